@@ -1,0 +1,155 @@
+import json
+import subprocess
+import sys
+import time
+
+import pyarrow.parquet as pq
+import pytest
+
+from wmrmoe_ray.cli import main
+
+TINY = ["--set", "vehicles_count=6", "--set", "duration=2.0"]
+
+
+def run_cli(*args):
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "wmrmoe_ray.cli", *args], capture_output=True, text=True)
+    return proc, time.perf_counter() - t0
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--density", "extreme"], "density='extreme' is unknown"),
+        (["--set", "vehicle_count=3"], "unknown config key 'vehicle_count'.*'vehicles_count'"),
+        (["--episodes", "0"], "--episodes 0"),
+        (["--policy", "idm-mobill"], "unknown policy 'idm-mobill'.*'idm-mobil'"),
+        (["--policy", "./no/such/checkpoint"], "does not exist"),
+        (["--workers", "0"], "--workers 0"),
+        (["--set", "reward.w_c=-1"], r"reward\.w_c=-1\.0 is out of range"),
+        (["--policy-option", "v0=-3"], r"rule\.v0"),
+        (["--address", "127.0.0.1:1"], "cannot reach a Ray cluster at 127.0.0.1:1"),
+    ],
+)
+def test_bad_input_fails_fast_with_a_clear_message(tmp_path, args, message, capsys):
+    import re
+
+    import ray
+
+    base = {"--policy": "idm-mobil", "--episodes": "2", "--out": str(tmp_path / "out")}
+    argv = ["eval"]
+    for k, v in base.items():
+        if k not in args:
+            argv += [k, v]
+    argv += args
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
+    assert not ray.is_initialized()
+    assert not (tmp_path / "out").exists()
+
+
+def test_earlier_results_are_never_overwritten(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text('{"keep": true}')
+    assert main(["eval", "--policy", "idm-mobil", "--episodes", "1", "--out", str(out), *TINY]) == 2
+    assert "already holds results" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text()) == {"keep": True}
+
+
+@pytest.mark.ray
+def test_eval_end_to_end_on_local_ray(tmp_path):
+    out = tmp_path / "ev"
+    proc, _ = run_cli(
+        "eval",
+        "--policy",
+        "idm-mobil",
+        "--density",
+        "low,high",
+        "--episodes",
+        "3",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+        *TINY,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = pq.read_table(out / "episodes.parquet").to_pylist()
+    assert len(table) == 6
+    assert {r["density_level"] for r in table} == {"low", "high"}
+    assert sorted({r["seed"] for r in table}) == [1_000_000_000, 1_000_000_001, 1_000_000_002]
+    row = table[0]
+    for key in (
+        "policy",
+        "return",
+        "cost",
+        "success",
+        "crashed",
+        "offroad",
+        "mean_speed",
+        "distance",
+        "density_measured",
+        "traffic_target_speed",
+        "traffic_politeness",
+        "simulator",
+    ):
+        assert key in row
+    assert len(row["traffic_time_wanted"]) == 6
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"low", "high"}
+    for level in summary.values():
+        assert {"AER", "AEC", "SR", "AS", "ATD", "episodes", "density_measured"} <= set(level)
+        assert level["episodes"] == 3
+    assert "| Algorithm |" in (out / "summary.md").read_text()
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["env_configs"]["low"]["vehicles_count"] == 6 and meta["simulator"] == ["stock"]
+    # rerunning into the same directory is refused; --overwrite replaces
+    again, _ = run_cli(
+        "eval",
+        "--policy",
+        "random",
+        "--density",
+        "low",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+        *TINY,
+    )
+    assert again.returncode == 2 and "--overwrite" in again.stderr
+    assert len(pq.read_table(out / "episodes.parquet")) == 6
+    again, _ = run_cli(
+        "eval",
+        "--policy",
+        "random",
+        "--density",
+        "low",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--overwrite",
+        *TINY,
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert len(pq.read_table(out / "episodes.parquet")) == 1
+
+
+@pytest.mark.ray
+def test_env_is_registered_inside_ray_workers(ray_local):
+    @ray_local.remote
+    def make_and_step():
+        import gymnasium as gym
+
+        import wmrmoe_ray  # noqa: F401
+
+        env = gym.make("wmrmoe/HighwayCMDP-v0", density="medium", vehicles_count=3)
+        obs, _ = env.reset(seed=0)
+        return obs.shape, env.step(env.action_space.sample())[-1]["cost"] >= 0
+
+    assert ray_local.get(make_and_step.remote()) == ((30,), True)

@@ -1,0 +1,247 @@
+"""The ``wmrmoe`` command.
+
+Every subcommand validates all of its input (config keys and ranges, policy names, output
+directories, cluster addresses) before Ray starts, and never overwrites earlier results without
+``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import yaml
+
+from wmrmoe_ray.cluster import ClusterError
+from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.eval.outputs import OutputExistsError
+
+
+class UsageError(ValueError):
+    """Bad command-line input; the message says how to fix it."""
+
+
+# -- shared parsing helpers -------------------------------------------------------------------
+def parse_assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
+    """``["a=1", "reward.w_c=0.5"]`` -> nested dict with YAML-typed values."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. vehicles_count=20).")
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError as exc:
+            raise UsageError(f"{what} {item!r}: cannot parse the value ({exc}).") from None
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise UsageError(f"{what} {item!r} conflicts with an earlier assignment.")
+        node[parts[-1]] = value
+    return out
+
+
+def load_config_file(path: str | None) -> dict[str, Any]:
+    if not path:
+        return {}
+    if not os.path.exists(path):
+        raise UsageError(f"--config {path!r} does not exist.")
+    try:
+        with open(path) as fh:
+            data = yaml.safe_load(fh) or {}
+    except yaml.YAMLError as exc:
+        raise UsageError(f"--config {path!r} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"--config {path!r} must hold a mapping of env config keys.")
+    return data
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("wmrmoe_ray", "ray", "torch", "highway-env", "gymnasium", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+# -- wmrmoe eval ------------------------------------------------------------------------------
+def _eval_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a policy at one or more traffic densities",
+        description="Evaluate a policy on the highway CMDP in parallel on Ray; writes "
+        "episodes.parquet, summary.json, summary.md and run.json under --out.",
+    )
+    p.add_argument(
+        "--policy",
+        required=True,
+        help="idm-mobil, random, or a checkpoint directory written by `wmrmoe train`",
+    )
+    p.add_argument(
+        "--density",
+        default="low,medium,high",
+        help="comma-separated: low, medium, high, or multiples of rho0 (default: %(default)s)",
+    )
+    p.add_argument("--episodes", type=int, default=100, help="episodes per density (default: 100)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="parallel episode workers, one CPU each (default: CPUs here)",
+    )
+    p.add_argument(
+        "--address", default=None, help="existing Ray cluster (host:port or auto); default: start a local Ray"
+    )
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed bank (default: 0)")
+    p.add_argument("--config", default=None, help="YAML file of env config keys")
+    p.add_argument(
+        "--set",
+        dest="env_set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="env config override, repeatable (e.g. --set vehicles_count=20)",
+    )
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="policy option, repeatable (e.g. --policy-option v0=28 for idm-mobil)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval)
+
+
+def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate everything ``wmrmoe eval`` needs; no Ray, no envs built."""
+    from wmrmoe_ray.cluster import check_address
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval import policies
+    from wmrmoe_ray.eval.outputs import check_out_dir
+    from wmrmoe_ray.eval.seeds import MAX_BANK
+
+    if args.episodes < 1:
+        raise UsageError(f"--episodes {args.episodes}: give at least 1 episode per density.")
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: give at least 1 worker.")
+    if not 0 <= args.seed <= MAX_BANK:
+        raise UsageError(f"--seed {args.seed}: evaluation seed banks are 0..{MAX_BANK}.")
+    densities = [d.strip() for d in str(args.density).split(",") if d.strip()]
+    if not densities:
+        raise UsageError("--density is empty; use e.g. low,medium,high.")
+    if len(set(densities)) != len(densities):
+        raise UsageError(f"--density {args.density!r} names a density twice.")
+    base = deep_merge(load_config_file(args.config), parse_assignments(args.env_set, "--set"))
+    if "density" in base:
+        raise UsageError("set the density with --density, not in --config/--set.")
+    configs = []
+    for d in densities:
+        try:
+            value: Any = float(d) if d not in ("low", "medium", "high") else d
+        except ValueError:
+            value = d
+        configs.append(CMDPConfig.from_dict(base, density=value))
+    try:
+        spec = policies.resolve(args.policy)
+        options = parse_assignments(args.policy_option, "--policy-option")
+        if options:
+            spec = type(spec)(name=spec.name, path=spec.path, options=options)
+        spec.build(configs[0])  # a bad policy option or checkpoint fails here, not in a worker
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"--policy {args.policy!r}: {exc}") from None
+    out = check_out_dir(args.out, args.overwrite)
+    check_address(args.address)
+    return {"configs": configs, "policy": spec, "out": out}
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from wmrmoe_ray.cluster import init_ray
+    from wmrmoe_ray.eval.harness import make_tasks, run_tasks
+    from wmrmoe_ray.eval.outputs import write_json, write_parquet, write_text
+    from wmrmoe_ray.eval.seeds import eval_seeds
+    from wmrmoe_ray.report.summary import markdown_table, summarise
+
+    plan = prepare_eval(args)
+    configs, spec, out = plan["configs"], plan["policy"], plan["out"]
+    started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    ray = init_ray(args.address, num_cpus=max(args.workers, os.cpu_count() or 1))
+    try:
+        tasks = make_tasks(configs, args.episodes, args.seed)
+        records = run_tasks(spec, tasks, args.workers, progress=not args.no_progress)
+    finally:
+        ray.shutdown()
+    wall = time.perf_counter() - t0
+    summary = summarise(records)
+    seeds = eval_seeds(args.episodes, args.seed)
+    meta = {
+        "command": "wmrmoe eval",
+        "argv": sys.argv,
+        "started_at": started,
+        "wall_s": wall,
+        "policy": {"name": spec.name, "path": spec.path, "options": spec.options, "label": spec.label},
+        "episodes_per_density": args.episodes,
+        "workers": args.workers,
+        "address": args.address,
+        "seed_bank": args.seed,
+        "seeds": [seeds[0], seeds[-1]],
+        "simulator": sorted({c.simulator for c in configs}),
+        "env_configs": {str(c.density): c.to_dict() for c in configs},
+        "hosts": sorted({r["host"] for r in records}),
+        "nodes": sorted({r["node_id"] for r in records}),
+        "versions": versions(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_parquet(out / "episodes.parquet", records)
+    write_json(out / "summary.json", summary)
+    table = markdown_table(summary, spec.label)
+    write_text(out / "summary.md", table)
+    write_json(out / "run.json", meta)
+    print(table)
+    print(f"wall time {wall:.1f} s, {len(records)} episodes on {args.workers} worker(s); results in {out}/")
+    return 0
+
+
+# -- entry point ------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wmrmoe", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _eval_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (UsageError, ConfigError, ClusterError, OutputExistsError) as exc:
+        print(f"wmrmoe {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"wmrmoe {args.command}: interrupted; nothing was written.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

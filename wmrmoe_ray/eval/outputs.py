@@ -1,0 +1,92 @@
+"""Result directories: refuse to overwrite earlier results, write atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+RESULT_FILES = ("episodes.parquet", "summary.json", "summary.md", "run.json")
+
+
+class OutputExistsError(FileExistsError):
+    pass
+
+
+def check_out_dir(
+    out: str | os.PathLike[str], overwrite: bool, result_files: Iterable[str] = RESULT_FILES
+) -> Path:
+    """Raise before any work if ``out`` holds earlier results and ``overwrite`` is False."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise OutputExistsError(f"--out {str(path)!r} is a file; pass a directory.")
+    existing = [name for name in result_files if (path / name).exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(
+            f"--out {str(path)!r} already holds results ({', '.join(existing)}); pass --overwrite "
+            "to replace them, or choose another directory."
+        )
+    parent = path.parent if not path.exists() else path
+    if not os.access(parent if parent.exists() else Path.cwd(), os.W_OK):
+        raise OutputExistsError(f"--out {str(path)!r} is not writable.")
+    return path
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, data: Any) -> None:
+    def w(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            json.dump(data, fh, indent=2, sort_keys=False, default=_json_default)
+            fh.write("\n")
+
+    _atomic_write(path, w)
+
+
+def write_text(path: Path, text: str) -> None:
+    def w(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    _atomic_write(path, w)
+
+
+def write_parquet(path: Path, records: list[dict[str, Any]]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pylist(records)
+    _atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+
+
+def read_parquet_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path).to_pylist()
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

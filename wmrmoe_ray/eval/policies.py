@@ -1,0 +1,151 @@
+"""Policies the harness can evaluate, behind one small interface.
+
+A policy is named by a *spec* string: a registered name (``idm-mobil``, ``random``) or, once
+training exists, a checkpoint path. Specs are resolved and validated in the driver before Ray
+starts (:func:`resolve`), then built inside each worker (:meth:`PolicySpec.build`), so nothing
+heavy crosses process boundaries and every later policy (trained WM-RMoE, baselines) plugs in by
+registering a builder with :func:`register_builder` or :func:`register_checkpoint_loader`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from wmrmoe_ray.envs.config import CMDPConfig
+
+
+class Policy(Protocol):
+    """What the harness calls. ``act`` takes the normalised observation, returns ``[a, delta]``."""
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None: ...
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def episode_stats(self) -> dict[str, float]:
+        """Extra per-episode figures for the record (e.g. mean router weights); may be empty."""
+        ...
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A resolved, picklable policy description."""
+
+    name: str  # registry name, or "checkpoint"
+    path: str | None = None  # checkpoint path when name == "checkpoint"
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return self.name if self.path is None else f"checkpoint:{os.path.basename(self.path)}"
+
+    def build(self, env_cfg: CMDPConfig) -> Policy:
+        if self.name == "checkpoint":
+            loader = _resolve_loader(self.path or "")
+            return loader(self.path or "", env_cfg, self.options)
+        return _BUILDERS[self.name](env_cfg, self.options)
+
+
+Builder = Callable[[CMDPConfig, dict[str, Any]], Policy]
+CheckpointLoader = Callable[[str, CMDPConfig, dict[str, Any]], Policy]
+_BUILDERS: dict[str, Builder] = {}
+_LOADERS: list[tuple[Callable[[str], bool], CheckpointLoader]] = []
+
+
+def register_builder(name: str, builder: Builder) -> None:
+    _BUILDERS[name] = builder
+
+
+def register_checkpoint_loader(matches: Callable[[str], bool], loader: CheckpointLoader) -> None:
+    """Register a loader for checkpoint directories that ``matches(path)`` recognises."""
+    _LOADERS.append((matches, loader))
+
+
+def _resolve_loader(path: str) -> CheckpointLoader:
+    for matches, loader in _LOADERS:
+        if matches(path):
+            return loader
+    raise ValueError(
+        f"{path!r} is not a checkpoint this version can load (no loader recognises it); "
+        "pass a checkpoint directory written by `wmrmoe train`, or a policy name: "
+        f"{', '.join(sorted(_BUILDERS))}."
+    )
+
+
+def resolve(spec: str) -> PolicySpec:
+    """Validate a policy spec string in the driver; raise ValueError naming the fix."""
+    _ensure_loaders()
+    if spec in _BUILDERS:
+        return PolicySpec(name=spec)
+    if os.sep in spec or spec.startswith(".") or os.path.exists(spec):
+        path = os.path.abspath(spec)
+        if not os.path.exists(path):
+            raise ValueError(f"checkpoint {spec!r} does not exist; check the path.")
+        _resolve_loader(path)
+        return PolicySpec(name="checkpoint", path=path)
+    near = difflib.get_close_matches(spec, list(_BUILDERS), n=1)
+    hint = f" Did you mean {near[0]!r}?" if near else ""
+    raise ValueError(
+        f"unknown policy {spec!r}.{hint} Known policies: {', '.join(sorted(_BUILDERS))}, "
+        "or a checkpoint directory."
+    )
+
+
+def _ensure_loaders() -> None:
+    """Import the modules that register checkpoint loaders (they live in higher layers)."""
+    for module in _LOADER_MODULES:
+        __import__(module)
+
+
+_LOADER_MODULES: list[str] = []
+
+
+# -- built-in policies ------------------------------------------------------------------------
+class RulePolicy:
+    """The IDM-MOBIL rule expert (core) as a single-env policy."""
+
+    def __init__(self, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
+        import torch
+
+        from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
+        from wmrmoe_ray.core.strict_config import from_mapping
+
+        self._torch = torch
+        self.expert = RuleExpert(env_cfg.layout(), from_mapping(RuleExpertConfig, options))
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with self._torch.no_grad():
+            return self.expert(self._torch.as_tensor(obs)).numpy().astype(np.float64)
+
+    def episode_stats(self) -> dict[str, float]:
+        return {}
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]^2, seeded by the episode seed (a lower reference)."""
+
+    def __init__(self, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
+        if options:
+            raise ValueError(f"policy 'random' takes no options, got {sorted(options)}")
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, size=2)
+
+    def episode_stats(self) -> dict[str, float]:
+        return {}
+
+
+register_builder("idm-mobil", RulePolicy)
+register_builder("random", RandomPolicy)

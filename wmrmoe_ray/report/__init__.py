@@ -1,0 +1,1 @@
+"""Tables and figures rebuilt from saved per-episode records (layer 4)."""
