@@ -222,11 +222,43 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- commands implemented in their own modules ----------------------------------------------
+DELEGATED = {
+    # "wmrmoe <name> ARGS..." -> <module>.main(ARGS) -> exit code; each parses its own arguments
+    "bench env": ("wmrmoe_ray.bench.env", "steps/s of the stock and fast simulators"),
+    "bench planner": ("wmrmoe_ray.bench.planner", "planning latency and achieved FLOP/s"),
+    "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
+}
+
+
+def _delegate(args: argparse.Namespace) -> int:
+    import importlib
+
+    module = importlib.import_module(args.delegate_module)
+    return int(module.main(args.rest) or 0)
+
+
+def _delegated_parsers(sub: argparse._SubParsersAction) -> None:
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for name, (module, help_text) in DELEGATED.items():
+        words = name.split()
+        target = sub
+        if len(words) == 2:
+            if words[0] not in groups:
+                group = sub.add_parser(words[0], help=f"{words[0]} commands")
+                groups[words[0]] = group.add_subparsers(dest="subcommand", required=True)
+            target = groups[words[0]]
+        p = target.add_parser(words[-1], help=help_text, add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=_delegate, delegate_module=module)
+
+
 # -- entry point ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="wmrmoe", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _eval_parser(sub)
+    _delegated_parsers(sub)
     return parser
 
 
