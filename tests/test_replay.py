@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from wmrmoe_ray.rllib.replay import SequenceReplay
+
+
+def episode(n, start, *, extra=None):
+    rows = {
+        "obs": np.arange(start, start + n, dtype=np.float32)[:, None].repeat(3, 1),
+        "prev_action": np.zeros((n, 2), np.float32),
+        "reward": np.arange(start, start + n, dtype=np.float32),
+        "cost": np.zeros(n, np.float32),
+        "cont": np.ones(n, np.float32),
+        "is_first": np.eye(1, n, dtype=bool)[0],
+    }
+    rows.update(extra or {})
+    return rows
+
+
+def test_windows_are_consecutive_rows_and_start_a_sequence():
+    rb = SequenceReplay(100, obs_dim=3, action_dim=2, seed=0)
+    rb.add_episode(episode(30, 0))
+    rb.add_episode(episode(30, 1000))
+    batch = rb.sample(16, 8)
+    assert batch["obs"].shape == (16, 8, 3) and batch["reward"].shape == (16, 8)
+    assert batch["is_first"][:, 0].all()
+    for b in range(16):
+        r = batch["reward"][b]
+        steps = np.diff(r)
+        # consecutive inside an episode; a jump only where the next episode starts (is_first)
+        for t, d in enumerate(steps, start=1):
+            assert d == 1 or (batch["is_first"][b, t] and r[t] == 1000)
+
+
+def test_ring_never_joins_newest_and_oldest_rows():
+    rb = SequenceReplay(50, obs_dim=3, action_dim=2, seed=1)
+    for i in range(7):
+        rb.add_episode(episode(20, 100 * i))
+    assert len(rb) == 50
+    newest = 100 * 6 + 19
+    for _ in range(50):
+        batch = rb.sample(32, 10)
+        r = batch["reward"]
+        # a window never continues past the newest row into the oldest
+        assert not np.any((r[:, :-1] == newest) & (r[:, 1:] != newest + 1))
+        assert batch["is_first"][:, 0].all()
+
+
+def test_extra_columns_and_validation():
+    rb = SequenceReplay(10, obs_dim=3, action_dim=2, columns={"u": ((), np.float32), "w": ((3,), np.float32)})
+    with pytest.raises(KeyError, match="lack columns"):
+        rb.add_episode(episode(4, 0))
+    rb.add_episode(episode(4, 0, extra={"u": np.ones(4, np.float32), "w": np.ones((4, 3), np.float32)}))
+    bad = episode(4, 0, extra={"u": np.ones(4, np.float32), "w": np.ones((4, 3), np.float32)})
+    bad["is_first"][0] = False
+    with pytest.raises(ValueError, match="is_first"):
+        rb.add_episode(bad)
+    with pytest.raises(ValueError, match="fewer than one window"):
+        rb.sample(2, 8)
+
+
+def test_state_round_trip_keeps_rows_and_rng():
+    rb = SequenceReplay(40, obs_dim=3, action_dim=2, seed=3)
+    for i in range(5):
+        rb.add_episode(episode(13, 100 * i))
+    other = SequenceReplay(40, obs_dim=3, action_dim=2, seed=99)
+    other.load_state_dict(rb.state_dict())
+    a, b = rb.sample(8, 6), other.sample(8, 6)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_bytes_per_step_is_small():
+    rb = SequenceReplay(1000, obs_dim=30, action_dim=2, columns={"trace": ((12,), np.float32)})
+    assert rb.bytes_per_step < 250

@@ -1,0 +1,1 @@
+"""RLlib adapters (layer 3): thin wrappers that call core/ for every piece of math."""
