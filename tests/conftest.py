@@ -7,9 +7,9 @@ os.environ.setdefault("PYTHONHASHSEED", "0")
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_local():
-    """A local Ray runtime shared by the tests that need one."""
+    """A local Ray runtime for one test module (module scope: test_cluster.py runs `ray stop`)."""
     import ray
 
     if not ray.is_initialized():

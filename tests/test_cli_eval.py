@@ -105,7 +105,7 @@ def test_eval_end_to_end_on_local_ray(tmp_path):
         assert level["episodes"] == 3
     assert "| Algorithm |" in (out / "summary.md").read_text()
     meta = json.loads((out / "run.json").read_text())
-    assert meta["env_configs"]["low"]["vehicles_count"] == 6 and meta["simulator"] == ["stock"]
+    assert meta["env_configs"]["low"]["vehicles_count"] == 6 and meta["simulator"] == ["fast"]
     # rerunning into the same directory is refused; --overwrite replaces
     again, _ = run_cli(
         "eval",

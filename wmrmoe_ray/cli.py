@@ -258,11 +258,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="wmrmoe", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _eval_parser(sub)
+    from wmrmoe_ray.training import add_parser as _train_parser
+
+    _train_parser(sub)
+    from wmrmoe_ray.tune.command import add_parser as _tune_parser
+
+    _tune_parser(sub)
     _delegated_parsers(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for name, (module, _) in DELEGATED.items():
+        words = name.split()
+        if argv[: len(words)] == words:
+            import importlib
+
+            # the module parses its own arguments (argparse.REMAINDER would drop leading options)
+            return int(importlib.import_module(module).main(argv[len(words) :]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -276,4 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the importable module, so that its exception classes are the ones other modules raise
+    from wmrmoe_ray.cli import main as _main
+
+    sys.exit(_main())

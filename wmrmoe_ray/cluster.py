@@ -42,22 +42,30 @@ def check_address(address: str | None, timeout_s: float = 5.0) -> None:
 
 
 def init_ray(address: str | None, *, num_cpus: int | None = None, quiet: bool = True) -> Any:
-    """``ray.init`` for our commands: local when ``address`` is None, else connect."""
+    """``ray.init`` for our commands: connect to ``address`` (or ``$RAY_ADDRESS``, set inside Ray
+    jobs); with neither, start a new local runtime."""
     import ray
 
     if ray.is_initialized():
         return ray
+    # Inside `ray job submit`, the job supervisor sets RAY_ADDRESS: use the job's cluster.
+    address = address or os.environ.get("RAY_ADDRESS") or None
     kwargs: dict[str, Any] = {
         "include_dashboard": False,
         "log_to_driver": not quiet,
         "configure_logging": True,
         "logging_level": "WARNING",
-        # workers must find the package even without an editable install on the driver's path
-        "runtime_env": {"env_vars": {"PYTHONHASHSEED": "0"}},
     }
     if address in (None, "", "local"):
+        # "local" starts a new runtime even when a `ray start` cluster runs on this machine
+        # (plain ray.init() would attach to it)
+        kwargs["address"] = "local"
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
+        kwargs["runtime_env"] = {"env_vars": {"PYTHONHASHSEED": "0"}}
     else:
+        # On a cluster, keep the job's own runtime env (``ray job submit --working-dir``): passing
+        # another one here makes Ray set up a merged env and re-extract the working dir while
+        # this driver imports from it (seen: a FileNotFoundError on a module of the package).
         kwargs.pop("include_dashboard")
         kwargs["address"] = address
     try:

@@ -107,7 +107,7 @@ class CMDPConfig:
     accel_range: tuple[float, float] = (-5.0, 5.0)  # [m/s^2]
     steering_range: tuple[float, float] = (-0.2, 0.2)  # [rad]
     density_window: float = 500.0  # [m] window ahead of the ego where density is measured
-    simulator: str = "stock"  # "stock" = highway-env's own step
+    simulator: str = "fast"  # "fast" (same trajectories as highway-env, ~8x faster) | "stock"
     reward: RewardConfig = field(default_factory=RewardConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
@@ -166,8 +166,9 @@ class CMDPConfig:
         )
 
 
-SIMULATORS = {"stock"}
-"""Simulation cores selectable by ``CMDPConfig.simulator``."""
+SIMULATORS = {"stock", "fast"}
+"""Simulation cores selectable by ``CMDPConfig.simulator``: ``"stock"`` = highway-env's own road,
+``"fast"`` = :mod:`wmrmoe_ray.envs.fast` (the same trajectories bit for bit, see docs/FAST_SIM.md)."""
 
 
 def density_factor(density: str | float) -> float:

@@ -10,7 +10,9 @@ What it changes relative to highway-env's ``highway-v0`` (everything else is hig
 - NPCs are :class:`~wmrmoe_ray.envs.traffic.RandomisedIDMVehicle` with parameters drawn per vehicle
   per episode from the env's seeded generator; density is ``vehicles_density`` = a multiple of rho0;
 - reward ``w_e r_effi + w_c r_comf`` on forward speed, cost ``c_DRF + c_out + c_col``, termination on
-  collision or road departure, truncation after ``duration * policy_frequency`` steps.
+  collision or road departure, truncation after ``duration * policy_frequency`` steps;
+- ``simulator="fast"`` (the default) runs highway-env's road through :mod:`wmrmoe_ray.envs.fast`,
+  which gives the same trajectories bit for bit; ``"stock"`` runs it as shipped (docs/FAST_SIM.md).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from highway_env.envs.common.action import action_factory
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.vehicle.kinematics import Vehicle
 
+from wmrmoe_ray.envs import fast
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor, density_label
 from wmrmoe_ray.envs.observation import normalise, raw_observation
 from wmrmoe_ray.envs.risk import drf_cost
@@ -98,6 +101,12 @@ class HighwayCMDPEnv(HighwayEnv):
         self.observation_space = spaces.Box(-1.0, 1.0, shape=(self.layout.obs_dim,), dtype=np.float32)
 
     # -- scene creation --------------------------------------------------------------------
+    def _create_road(self) -> None:
+        """highway-env's road; with ``simulator="fast"`` wrapped as a :class:`~.fast.FastRoad`."""
+        super()._create_road()
+        if self.cmdp.simulator == "fast":
+            self.road = fast.FastRoad.from_road(self.road)
+
     def _create_vehicles(self) -> None:
         """highway-env's ``HighwayEnv._create_vehicles`` with our density and randomisation."""
         cfg = self.cmdp
@@ -106,13 +115,14 @@ class HighwayCMDPEnv(HighwayEnv):
         if cfg.density == "medium":
             factor *= float(rng.uniform(1.0 - cfg.medium_jitter, 1.0 + cfg.medium_jitter))
         self._density_factor = factor
-        ego = Vehicle.create_random(self.road, speed=cfg.ego_speed, lane_id=None, spacing=cfg.ego_spacing)
+        create = fast.create_random if cfg.simulator == "fast" else _stock_create_random
+        ego = create(Vehicle, self.road, speed=cfg.ego_speed, lane_id=None, spacing=cfg.ego_spacing)
         ego = self.action_type.vehicle_class(self.road, ego.position, ego.heading, ego.speed)
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
         self._traffic_samples = []
         for _ in range(cfg.vehicles_count):
-            vehicle = RandomisedIDMVehicle.create_random(self.road, spacing=1.0 / factor)
+            vehicle = create(RandomisedIDMVehicle, self.road, spacing=1.0 / factor)
             self._traffic_samples.append(vehicle.sample_parameters(rng, cfg.traffic))
             self.road.vehicles.append(vehicle)
 
@@ -201,6 +211,8 @@ class HighwayCMDPEnv(HighwayEnv):
 
     # -- helpers ---------------------------------------------------------------------------
     def scene(self) -> Scene:
+        if self.cmdp.simulator == "fast":
+            return fast.scene_from_road(self.road, self.vehicle)
         return scene_from_road(self.road, self.vehicle)
 
     def is_offroad(self, scene: Scene) -> bool:
@@ -227,3 +239,7 @@ class HighwayCMDPEnv(HighwayEnv):
 
     def _info(self, obs: Any, action: Any = None) -> dict[str, Any]:
         return {}
+
+
+def _stock_create_random(cls: type[Vehicle], road: Any, **kwargs: Any) -> Vehicle:
+    return cls.create_random(road, **kwargs)

@@ -42,7 +42,12 @@ class PolicySpec:
 
     @property
     def label(self) -> str:
-        return self.name if self.path is None else f"checkpoint:{os.path.basename(self.path)}"
+        if self.path is None:
+            return self.name
+        path = os.path.normpath(self.path)
+        if os.path.basename(path) == "checkpoint":  # <run dir>/checkpoint: name it by the run
+            path = os.path.dirname(path)
+        return f"wm-rmoe:{os.path.basename(path)}"
 
     def build(self, env_cfg: CMDPConfig) -> Policy:
         if self.name == "checkpoint":
@@ -67,6 +72,7 @@ def register_checkpoint_loader(matches: Callable[[str], bool], loader: Checkpoin
 
 
 def _resolve_loader(path: str) -> CheckpointLoader:
+    _ensure_loaders()
     for matches, loader in _LOADERS:
         if matches(path):
             return loader
@@ -102,7 +108,7 @@ def _ensure_loaders() -> None:
         __import__(module)
 
 
-_LOADER_MODULES: list[str] = []
+_LOADER_MODULES: list[str] = ["wmrmoe_ray.eval.checkpoint_policy"]
 
 
 # -- built-in policies ------------------------------------------------------------------------

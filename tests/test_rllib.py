@@ -1,0 +1,169 @@
+"""RLlib adapters: compilation, weight and lambda sync, save/load, resume (debug preset)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+pytestmark = pytest.mark.ray
+
+ENV = {"vehicles_count": 6, "duration": 3.0}
+
+
+def build(preset_overrides=None, runners=1):
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
+    cfg = (
+        WMRMoEConfig()
+        .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
+        .env_runners(num_env_runners=runners, num_envs_per_env_runner=1, rollout_fragment_length=20)
+        .training(preset="debug", method=preset_overrides or {})
+        .debugging(log_level="ERROR")
+    )
+    return cfg.build_algo()
+
+
+def learner_module(algo):
+    return algo.learner_group._learner.module["default_policy"].unwrapped()
+
+
+@pytest.fixture(scope="module")
+def trained(ray_local):
+    # lambda starts away from 0 and moves fast, so that a stale copy on the runner would show
+    algo = build({"lagrange": {"init": 0.5, "lr": 1.0}})
+    results = [algo.train() for _ in range(2)]
+    yield algo, results
+    algo.stop()
+
+
+def test_compiles_and_reports_namespaced_metrics(trained):
+    _, results = trained
+    last = results[-1]
+    learner = last["learners"]["default_policy"]
+    for prefix in ("wm/", "actor/", "critic/", "lagrange/", "router/"):
+        assert any(k.startswith(prefix) for k in learner), f"no {prefix} metrics: {sorted(learner)}"
+    runners = last["env_runners"]
+    assert any(k.startswith("env/") for k in runners) and any(k.startswith("planner/") for k in runners)
+    assert last["wmrmoe/learner_updates"] > 0 and last["wmrmoe/env_steps"] == 40
+    assert np.isfinite(learner["wm/loss"])
+
+
+def test_runner_weights_and_lambda_equal_the_learners(trained):
+    algo, _ = trained
+    learner_state = learner_module(algo).get_state()
+    runner_states = algo.env_runner_group.foreach_env_runner(
+        lambda r: r.module.get_state(), local_env_runner=False
+    )
+    assert len(runner_states) == 1
+    runner_state = runner_states[0]
+    lam = float(learner_state["lagrange_lambda"])
+    assert lam != 0.5  # it moved during training ...
+    assert float(runner_state["lagrange_lambda"]) == lam  # ... and the runner has the new value
+    assert set(runner_state) == set(learner_state)
+    for key, value in learner_state.items():
+        np.testing.assert_array_equal(np.asarray(runner_state[key]), np.asarray(value), err_msg=key)
+
+
+def _actions(module, seed):
+    module.set_seed(seed)
+    gen = np.random.default_rng(0)
+    obs = torch.as_tensor(gen.uniform(-0.5, 0.5, size=(3, 1, 30)), dtype=torch.float32)
+    init = module.get_initial_state()
+    state = {k: torch.as_tensor(np.stack([v] * 3)) for k, v in init.items()}
+    out = module._forward_inference({"obs": obs, "state_in": state, "is_first": torch.ones(3, 1)})
+    return out["actions"].numpy()
+
+
+def test_save_then_load_gives_identical_actions(trained, tmp_path):
+    from ray.rllib.algorithms.algorithm import Algorithm
+
+    algo, _ = trained
+    path = tmp_path / "ckpt"
+    algo.save_to_path(str(path))
+    restored = Algorithm.from_checkpoint(str(path))
+    try:
+        a = _actions(learner_module(algo), seed=3)
+        b = _actions(learner_module(restored), seed=3)
+        np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(a, _actions(learner_module(restored), seed=4))  # seeds matter
+        assert restored._env_steps == algo._env_steps and restored.iteration == algo.iteration
+    finally:
+        restored.stop()
+
+
+def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
+    out = tmp_path / "run"
+    common = [
+        "-m",
+        "wmrmoe_ray.cli",
+        "train",
+        "--preset",
+        "debug",
+        "--num-env-runners",
+        "1",
+        "--rollout-fragment-length",
+        "20",
+        "--env-set",
+        "vehicles_count=6",
+        "--env-set",
+        "duration=3.0",
+        "--out",
+        str(out),
+        "--quiet",
+        "--set",
+        "lagrange.init=0.5",
+        "--set",
+        "lagrange.lr=1.0",
+    ]
+    first = subprocess.run(
+        [sys.executable, *common, "--stop-env-steps", "60"], capture_output=True, text=True
+    )
+    assert first.returncode == 0, first.stderr[-3000:]
+    rows1 = pq.read_table(out / "results.parquet").to_pylist()
+    policy1 = torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)
+    lam1 = float(policy1["state_dict"]["lagrange_lambda"])
+    assert lam1 == pytest.approx(rows1[-1]["lambda"])
+    again = subprocess.run(
+        [sys.executable, *common, "--stop-env-steps", "100"], capture_output=True, text=True
+    )
+    assert again.returncode == 2 and "--resume" in again.stderr  # never silently restarts
+    second = subprocess.run(
+        [sys.executable, *common, "--stop-env-steps", "100", "--resume"], capture_output=True, text=True
+    )
+    assert second.returncode == 0, second.stderr[-3000:]
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
+
+    def nan_none(rs):
+        return [{k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in r.items()} for r in rs]
+
+    assert nan_none(rows[: len(rows1)]) == nan_none(rows1)  # the earlier curve is kept
+    steps = [r["env_steps"] for r in rows]
+    assert steps == sorted(steps) and steps[len(rows1)] == steps[len(rows1) - 1] + 20 and steps[-1] == 100
+    updates = [r["learner_updates"] for r in rows]
+    assert updates[len(rows1)] >= updates[len(rows1) - 1]  # counters continue, not restart
+    assert json.loads((out / "config.json").read_text())["preset"] == "debug"
+    # bad resume input is refused before Ray starts
+    bad = subprocess.run(
+        [sys.executable, *common[:-4], "--stop-env-steps", "120", "--resume", "--set", "planner.horizon=4"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "differs" in bad.stderr
+
+
+def test_corrupt_checkpoint_is_refused(tmp_path):
+    from wmrmoe_ray.cli import main
+
+    run = tmp_path / "run"
+    (run / "checkpoint").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoint" / "wmrmoe_policy.pt").write_bytes(b"not a torch file")
+    rc = main(["train", "--preset", "debug", "--stop-env-steps", "10", "--out", str(run), "--resume"])
+    assert rc == 2
+    rc = main(["eval", "--policy", str(run / "checkpoint"), "--episodes", "1", "--out", str(tmp_path / "ev")])
+    assert rc == 2

@@ -1,0 +1,103 @@
+"""Sweep files: every file in tune_configs/ loads, validates and builds; bad input fails early."""
+
+import pathlib
+
+import pytest
+
+from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.tune.spec import ABLATIONS, cell_configs, load_spec
+
+CONFIGS = sorted((pathlib.Path(__file__).resolve().parents[1] / "tune_configs").glob("*.yaml"))
+
+
+def test_there_are_the_five_sweeps():
+    assert {p.stem for p in CONFIGS} >= {"seeds", "horizon", "density_eval", "dh_tuning", "ablations"}
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("smoke", [False, True])
+def test_every_sweep_file_loads_validates_and_builds(path, smoke, tmp_path):
+    from wmrmoe_ray.tune.sweep import param_space, trial_resources
+
+    spec = load_spec(path, smoke=smoke)
+    assert spec.description and spec.success  # each file states its budget and success criteria
+    assert spec.budget.stop_env_steps >= 1 and spec.budget.densities
+    if spec.kind == "train":
+        space = param_space(spec)
+        assert set(space) == {"spec", "cell"}
+        pgf = trial_resources(spec)
+        assert len(pgf.bundles) == 1 + spec.runners.num_env_runners
+        for cell in spec.cells():
+            method, _env = cell_configs(spec, cell)
+            for key, value in cell.items():
+                if key.startswith("planner.") or key.startswith("training."):
+                    section, name = key.split(".")
+                    assert getattr(getattr(method, section), name) == pytest.approx(value)
+            if "ablation" in cell and cell["ablation"] == "no_rule_expert":
+                assert not method.planner.use_rule_expert
+    else:
+        assert spec.checkpoints
+    if smoke:
+        assert spec.budget.eval_episodes <= 2
+        assert spec.kind == "eval" or spec.budget.stop_env_steps <= 100
+
+
+def test_ablations_cover_the_paper_table():
+    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "ablations.yaml")
+    assert set(spec.grid["ablation"]) == set(ABLATIONS)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"bugdet": {}}, r"unknown config key 'bugdet'.*'budget'"),
+        ({"grid": {"planner.horizn": [5]}}, r"planner\.horizn|horizn"),
+        ({"grid": {"ablation": ["no_brakes"]}}, "unknown"),
+        ({"budget": {"stop_env_steps": 0}}, "stop_env_steps"),
+        ({"budget": {"densities": ["extreme"]}}, "extreme"),
+        ({"grid": {"planner.horizon": [0]}}, "planner.horizon"),
+        ({"runners": {"num_env_runners": -1}}, "num_env_runners"),
+    ],
+)
+def test_bad_sweep_input_names_the_problem(overrides, message):
+    path = pathlib.Path(CONFIGS[0]).parent / "seeds.yaml"
+    with pytest.raises(ConfigError, match=message):
+        load_spec(path, overrides=overrides)
+
+
+def test_cli_refuses_bad_files_before_ray_starts(tmp_path, capsys):
+    import ray
+
+    from wmrmoe_ray.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\ndescription: d\nsuccess: s\ngrid: {planner.horizon: [-3]}\n")
+    assert main(["tune", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "planner.horizon" in capsys.readouterr().err
+    assert main(["tune", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["tune", str(CONFIGS[0]), "--resume", "--out", str(tmp_path / "nothing")]) == 2
+    assert not ray.is_initialized()
+
+
+def test_cell_table_mean_and_std_over_seeds():
+    from wmrmoe_ray.report.sweep_table import aggregate_cells
+
+    recs = []
+    for seed, ret in ((0, 10.0), (1, 20.0)):
+        for _ in range(3):
+            recs.append(
+                {
+                    "cell": "H=5",
+                    "density_level": "medium",
+                    "train_seed": seed,
+                    "return": ret,
+                    "cost": 1.0,
+                    "success": True,
+                    "mean_speed": 25.0,
+                    "distance": 500.0,
+                }
+            )
+    (row,) = aggregate_cells(recs)
+    assert row["n_seeds"] == 2 and row["episodes"] == 6 and row["std_over"] == "seeds"
+    assert row["AER_mean"] == pytest.approx(15.0) and row["AER_std"] == pytest.approx(5.0)
+    assert row["SR_mean"] == pytest.approx(100.0)

@@ -1,0 +1,289 @@
+import dataclasses
+
+import pytest
+import torch
+
+from wmrmoe_ray.core.protocols import LatentDynamics, Prediction
+from wmrmoe_ray.core.strict_config import ConfigError, from_mapping
+from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
+
+TINY = WorldModelConfig(
+    deter=16, stoch_groups=4, stoch_classes=4, hidden=16, layers=1, head_hidden=16, bins=15, seq_len=8
+)
+B, T, D, A = 3, 7, TINY.obs_dim, TINY.action_dim
+WEIGHTS = {
+    "recon": "recon_weight",
+    "reward": "reward_weight",
+    "cost": "cost_weight",
+    "cont": "cont_weight",
+    "kl_dyn": "kl_dyn",
+    "kl_rep": "kl_rep",
+}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The test machine is shared: more threads only oversubscribe it."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make_batch(b=B, t=T, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    is_first = torch.zeros(b, t, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_first[0, 4] = True
+    cost = torch.rand(b, t, generator=g)
+    cost[1, 3] = 5.3  # a collision step
+    cont = torch.ones(b, t)
+    cont[1, 3] = 0.0
+    return {
+        "obs": torch.rand(b, t, D, generator=g) * 2 - 1,
+        "prev_action": torch.rand(b, t, A, generator=g) * 2 - 1,
+        "reward": torch.randn(b, t, generator=g),
+        "cost": cost,
+        "cont": cont,
+        "is_first": is_first,
+    }
+
+
+def model(seed=0, cfg=TINY):
+    torch.manual_seed(seed)
+    return RSSMWorldModel(cfg)
+
+
+def test_implements_the_protocol_and_shapes():
+    wm = model()
+    assert isinstance(wm, LatentDynamics)
+    assert wm.feat_dim == 16 + 4 * 4
+    s0 = wm.initial_state(B)
+    assert s0["deter"].shape == (B, 16) and s0["stoch"].shape == (B, 4, 4)
+    post, prior = wm.obs_step(s0, torch.zeros(B, A), torch.zeros(B, D), torch.ones(B, dtype=torch.bool))
+    assert post["stoch"].shape == prior["stoch"].shape == (B, 4, 4)
+    torch.testing.assert_close(post["stoch"].sum(-1), torch.ones(B, 4))
+    batch = make_batch()
+    posts, priors = wm.observe(batch["obs"], batch["prev_action"], batch["is_first"])
+    for s in (posts, priors):
+        assert s["deter"].shape == (B, T, 16) and s["stoch"].shape == (B, T, 4, 4)
+    feat = wm.features(posts)
+    assert feat.shape == (B, T, wm.feat_dim)
+    pred = wm.predict(feat)
+    assert isinstance(pred, Prediction)
+    assert pred.reward.shape == pred.cost.shape == pred.cont.shape == (B, T)
+    assert (pred.cost >= 0).all() and ((pred.cont >= 0) & (pred.cont <= 1)).all()
+    dec = wm.decode(feat)
+    assert dec.shape == (B, T, D) and dec.abs().max() <= 1.0
+    # img_step over any leading shape, e.g. (B, N)
+    s = {k: v[:, :1].expand(B, 5, *v.shape[2:]) for k, v in posts.items()}
+    nxt = wm.img_step(s, torch.zeros(B, 5, A))
+    assert nxt["deter"].shape == (B, 5, 16)
+    roll = wm.rollout(s, torch.zeros(B, 5, 6, A))
+    assert roll["stoch"].shape == (B, 5, 6, 4, 4)
+
+
+def test_loss_finite_and_every_parameter_gets_a_gradient():
+    # free bits off: below free_nats the KL is constant and the prior gets no gradient by design
+    wm = model(cfg=dataclasses.replace(TINY, free_nats=0.0))
+    total, metrics, posts = wm.loss(make_batch())
+    assert torch.isfinite(total)
+    for key in ("wm/loss", "wm/kl", "wm/recon", "wm/reward", "wm/cost", "wm/cont"):
+        assert key in metrics and torch.isfinite(torch.tensor(metrics[key]))
+    assert all(k.startswith("wm/") for k in metrics)
+    assert not any(v.requires_grad for v in posts.values())
+    total.backward()
+    for name, p in wm.named_parameters():
+        assert p.grad is not None, f"{name} got no gradient"
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, f"{name} got a zero gradient"
+
+
+@pytest.mark.parametrize("term", list(WEIGHTS))
+def test_zero_weight_gives_zero_loss_for_that_term(term):
+    batch = make_batch()
+    wm = model()
+    torch.manual_seed(1)
+    full, m_full, _ = wm.loss(batch)
+    wm.cfg = dataclasses.replace(TINY, **{WEIGHTS[term]: 0.0})
+    torch.manual_seed(1)
+    without, m_without, _ = wm.loss(batch)
+    weight = getattr(TINY, WEIGHTS[term])
+    assert m_without[f"wm/{term}"] == pytest.approx(m_full[f"wm/{term}"])
+    assert (full - without).item() == pytest.approx(weight * m_full[f"wm/{term}"], rel=1e-5, abs=1e-6)
+    # only this term with a weight: the total is that term alone
+    wm.cfg = dataclasses.replace(TINY, **{w: 0.0 for t, w in WEIGHTS.items() if t != term})
+    torch.manual_seed(1)
+    alone, _, _ = wm.loss(batch)
+    assert alone.item() == pytest.approx(weight * m_full[f"wm/{term}"], rel=1e-5)
+
+
+def test_zero_weight_head_gets_no_gradient():
+    wm = model()
+    wm.cfg = dataclasses.replace(TINY, cost_weight=0.0, reward_weight=0.0)
+    total, _, _ = wm.loss(make_batch())
+    total.backward()
+    for head in (wm.cost_head, wm.reward_head):
+        assert all(p.grad is None or p.grad.abs().max() == 0 for p in head.parameters())
+    assert wm.cont_head.out.weight.grad.abs().sum() > 0
+
+
+def test_all_zero_weights_give_zero_loss():
+    wm = model()
+    wm.cfg = dataclasses.replace(TINY, **{w: 0.0 for w in WEIGHTS.values()})
+    total, _, _ = wm.loss(make_batch())
+    assert total.item() == 0.0
+
+
+def test_positive_cost_steps_are_up_weighted():
+    wm = model()
+    batch = make_batch()
+    torch.manual_seed(3)
+    _, m10, _ = wm.loss(batch)
+    wm.cfg = dataclasses.replace(TINY, cost_pos_weight=1.0)
+    torch.manual_seed(3)
+    _, m1, _ = wm.loss(batch)
+    assert m10["wm/cost"] > m1["wm/cost"]
+
+
+def test_observe_and_obs_step_agree():
+    wm = model()
+    batch = make_batch()
+    posts, priors = wm.observe(
+        batch["obs"], batch["prev_action"], batch["is_first"], generator=torch.Generator().manual_seed(7)
+    )
+    g = torch.Generator().manual_seed(7)
+    state = wm.initial_state(B)
+    for t in range(T):
+        post, prior = wm.obs_step(
+            state, batch["prev_action"][:, t], batch["obs"][:, t], batch["is_first"][:, t], generator=g
+        )
+        for key in post:
+            torch.testing.assert_close(post[key], posts[key][:, t], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(prior[key], priors[key][:, t], rtol=1e-5, atol=1e-5)
+        state = post
+
+
+def test_is_first_resets_the_state():
+    wm = model()
+    batch = make_batch()
+    posts, _ = wm.observe(batch["obs"], batch["prev_action"], batch["is_first"])
+    # sequence 0 restarts at t = 4: its deter there equals a fresh start on the same observation
+    fresh, _ = wm.observe(batch["obs"][:1, 4:], batch["prev_action"][:1, 4:], batch["is_first"][:1, 4:])
+    torch.testing.assert_close(posts["deter"][0, 4], fresh["deter"][0, 0])
+
+
+def test_same_generator_same_imagination():
+    wm = model()
+    s = wm.initial_state(4)
+    a = torch.rand(4, 10, A) * 2 - 1
+    r1 = wm.rollout(s, a, torch.Generator().manual_seed(3))
+    r2 = wm.rollout(s, a, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(r1["stoch"], r2["stoch"])
+    m1, m2 = wm.rollout(s, a, sample=False), wm.rollout(s, a, sample=False)
+    torch.testing.assert_close(m1["deter"], m2["deter"])
+
+
+def test_config_is_strict():
+    with pytest.raises(ConfigError, match="deter"):
+        from_mapping(WorldModelConfig, {"detr": 64})
+    with pytest.raises(ConfigError, match="bins"):
+        from_mapping(WorldModelConfig, {"bins": 64})
+    with pytest.raises(ConfigError, match="free_nats"):
+        from_mapping(WorldModelConfig, {"free_nats": -1.0})
+
+
+def _synthetic_dataset(n_seq, t, seed):
+    """Linear dynamics in a 30-dim obs, reward and cost functions of the obs, episodes ending."""
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(D, D, generator=g) * 0.15
+    act = torch.randn(A, D, generator=g) * 0.3
+    obs = torch.zeros(n_seq, t, D)
+    prev_a = torch.zeros(n_seq, t, A)
+    x = torch.rand(n_seq, D, generator=g) - 0.5
+    for i in range(t):
+        a = torch.rand(n_seq, A, generator=g) * 2 - 1
+        obs[:, i] = x
+        if i + 1 < t:
+            prev_a[:, i + 1] = a
+        x = torch.tanh(x @ mix + a @ act)
+    reward = obs[..., 0] + 0.5 * obs[..., 1]
+    cost = torch.where(obs[..., 2] > 0.3, 5.0, 0.0) + obs[..., 3].abs()
+    is_first = torch.zeros(n_seq, t, dtype=torch.bool)
+    is_first[:, 0] = True
+    cont = torch.ones(n_seq, t)
+    return {
+        "obs": obs,
+        "prev_action": prev_a,
+        "reward": reward,
+        "cost": cost,
+        "cont": cont,
+        "is_first": is_first,
+    }
+
+
+def test_training_reduces_the_loss():
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY, deter=32, hidden=32, head_hidden=32, lr=3e-3)
+    wm = RSSMWorldModel(cfg)
+    data = _synthetic_dataset(32, 12, seed=0)
+    opt = torch.optim.Adam(wm.parameters(), lr=cfg.lr)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        first, m0, _ = wm.loss(data)
+    for _ in range(100):  # about 5 s on one loaded CPU thread
+        idx = torch.randint(0, 32, (8,), generator=g)
+        loss, _, _ = wm.loss({k: v[idx] for k, v in data.items()})
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        last, m1, _ = wm.loss(data)
+    assert last.item() < 0.5 * first.item()
+    for term in ("recon", "reward", "cost"):
+        assert m1[f"wm/{term}"] < 0.5 * m0[f"wm/{term}"], term
+
+
+def test_twohot_round_trip_and_expectation():
+    from wmrmoe_ray.core.networks import TwoHot
+
+    cost = TwoHot(63, max_value=100.0, scale=1e-3, nonneg=True)
+    y = torch.tensor([0.0, 2e-4, 3e-3, 0.05, 0.7, 5.2, 80.0])
+    target = cost.encode(y)
+    torch.testing.assert_close(target.sum(-1), torch.ones(7))
+    assert (target >= 0).all() and ((target > 0).sum(-1) <= 2).all()
+    # a perfectly learned two-hot gives back the target (to the grid's interpolation error)
+    back = cost.mean(torch.log(target + 1e-30))
+    torch.testing.assert_close(back, y, rtol=0.03, atol=2e-5)
+    # the mean is the plain expectation: a 10 % chance of 5.0 and 90 % of ~0 is about 0.5
+    mix = 0.1 * cost.encode(torch.tensor(5.0)) + 0.9 * cost.encode(torch.tensor(0.0))
+    assert cost.mean(torch.log(mix)).item() == pytest.approx(0.5, rel=0.03)
+    reward = TwoHot(63, max_value=100.0)
+    r = torch.tensor([-1.5, -0.2, 0.0, 0.4, 1.0])
+    torch.testing.assert_close(reward.mean(torch.log(reward.encode(r) + 1e-30)), r, rtol=0.03, atol=0.02)
+
+
+def test_cost_unweighting_recovers_the_expected_cost():
+    """Fit a free cost distribution with the x10 loss weight on c >= 1; predict() must undo it."""
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY, cost_pos_weight=10.0)
+    wm = RSSMWorldModel(cfg)
+    bins = wm.cost_bins
+    y = torch.where(torch.arange(4000) < 400, 5.0, 0.002)  # 10 % collisions: E[c] = 0.5018
+    w = torch.where(y >= cfg.cost_pos_threshold, cfg.cost_pos_weight, 1.0)
+    logits = torch.zeros(bins.bins, requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=0.1)
+    # one shared distribution for every sample: the weighted CE mean is CE against the mean target
+    target = (w[:, None] * bins.encode(y)).mean(0)
+    for _ in range(300):
+        loss = -(target * torch.log_softmax(logits, -1)).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        raw = bins.mean(logits).item()
+        calibrated = bins.mean(logits, wm._cost_shift).item()
+    assert raw == pytest.approx(10 * 0.1 * 5 / (10 * 0.1 + 0.9), rel=0.05)  # the weighted mean, ~2.6
+    assert calibrated == pytest.approx(0.5018, rel=0.05)
+    off = RSSMWorldModel(dataclasses.replace(cfg, cost_unweight=False))
+    assert off._cost_shift is None

@@ -1,0 +1,27 @@
+name: horizon
+description: >
+  The paper's horizon ablation (Sec. V-C, Fig. "Learning dynamics under different planning
+  horizons"): the GMM-CCEM planning horizon H in {5, 10, 15, 20}, three seeds each.
+success: >
+  Paper: H = 15 reaches the highest reward and a success rate near 1.0; H = 5 and 10 plateau
+  early; H = 20 oscillates. Check: the H = 15 cell has the highest AER at medium density and an
+  SR of at least 95 %.
+preset: cpu
+grid:
+  planner.horizon: [5, 10, 15, 20]
+  training.seed: [0, 1, 2]
+budget:
+  stop_env_steps: 300000
+  eval_episodes: 100
+  densities: [medium]
+  checkpoint_every: 20
+criteria:
+  - {metric: SR, op: ">=", value: 95.0, density: medium, cell: "planner.horizon=15"}
+smoke:
+  preset: debug
+  env: {vehicles_count: 8, duration: 3.0}
+  grid:
+    planner.horizon: [2, 4]
+    training.seed: [0]
+  budget: {stop_env_steps: 60, eval_episodes: 2, densities: [medium], checkpoint_every: 2}
+  runners: {rollout_fragment_length: 20}

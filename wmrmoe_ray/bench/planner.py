@@ -1,0 +1,194 @@
+"""``wmrmoe bench planner``: latency of one GMM-CCEM decision and its achieved FLOP/s.
+
+Builds every part of the method from a preset with random weights (the RSSM, the long-term
+expert's actor, the router, the rule expert), warm-starts the planner with one decision, then
+times ``--repeats`` steady-state decisions (each from the previous decision's memory) on
+``--threads`` CPU threads or one CUDA device. Latency does not depend on the weights' values.
+
+FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one decision, which counts the matrix
+products (linear layers, GRU gates, einsum/bmm); elementwise work (LayerNorm, softmax, the rule
+expert, EM's distance terms) is not counted, so ``achieved_gflops`` is a lower bound on the work
+done. ``matmul_peak_gflops`` is a plain square fp32 ``torch.matmul`` timed in the same process on
+the same threads or device, the reference for ``fraction_of_peak``.
+
+Example::
+
+    wmrmoe bench planner --preset cpu --json
+    wmrmoe bench planner --preset cpu --batch 8 --json
+    wmrmoe bench planner --preset paper --repeats 5 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from torch.utils.flop_counter import FlopCounterMode
+
+from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
+from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
+from wmrmoe_ray.core.planner import PlanResult, plan
+from wmrmoe_ray.core.strict_config import ConfigError
+
+
+def _overrides(items: Sequence[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r} must look like KEY=VALUE (e.g. planner.candidates=128).")
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def scene(batch: int) -> torch.Tensor:
+    """A plausible normalised observation (B, D): ego in lane 1 at 25 m/s, three neighbours."""
+    raw = np.zeros(DEFAULT_LAYOUT.obs_dim)
+    raw[:6] = (100.0, 4.0, 25.0, 0.0, 1.0, 0.0)
+    for i, (dx, dy, dvx) in enumerate([(20.0, 0.0, -5.0), (-15.0, 4.0, 2.0), (35.0, -4.0, -3.0)]):
+        j = FEATURES_PER_VEHICLE * (1 + i)
+        raw[j : j + 6] = (dx, dy, dvx, 0.0, 1.0, 0.0)
+    off, scale = DEFAULT_LAYOUT.offsets_scales()
+    norm = (raw - off) / scale
+    norm[FEATURES_PER_VEHICLE * 4 :] = 0.0
+    return torch.tensor(norm, dtype=torch.float32).expand(batch, -1).clone()
+
+
+def matmul_peak_gflops(device: torch.device, n: int = 1024, reps: int = 20) -> float:
+    """Best-of-``reps`` GFLOP/s of an ``n x n`` fp32 matmul (2 n^3 FLOPs) on ``device``."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    best = float("inf")
+    for _ in range(3):
+        a @ b
+    for _ in range(reps):
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def run(
+    cfg: MethodConfig, batch: int, device: torch.device, repeats: int, warmup: int, seed: int = 0
+) -> dict[str, Any]:
+    """Time ``repeats`` decisions; returns the benchmark record (without the matmul peak)."""
+    torch.manual_seed(seed)
+    parts = build_parts(cfg, device)
+    wm, expert, router, rule = parts.world_model, parts.expert, parts.router, parts.rule
+    for m in (wm, expert, router):
+        m.eval()
+    obs = scene(batch).to(device)
+    gen = torch.Generator(device=device).manual_seed(seed)
+    with torch.no_grad():
+        state, _ = wm.obs_step(
+            wm.initial_state(batch),
+            torch.zeros(batch, cfg.planner.action_dim, device=device),
+            obs,
+            torch.ones(batch, dtype=torch.bool, device=device),
+            generator=gen,
+        )
+    kwargs = dict(generator=gen, actor=expert.actor, rule=rule, router=router, lagrange_lambda=0.1)
+
+    def decide(memory: Any) -> PlanResult:
+        return plan(wm, state, obs, cfg.planner, memory=memory, **kwargs)  # type: ignore[arg-type]
+
+    result = decide(None)
+    for _ in range(warmup):
+        result = decide(result.memory)
+    with FlopCounterMode(display=False) as counter:
+        decide(result.memory)
+    flops = counter.get_total_flops()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        result = decide(result.memory)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    p95 = float(np.percentile(times, 95))
+    return {
+        "median_ms": round(median * 1e3, 3),
+        "p95_ms": round(p95 * 1e3, 3),
+        "batch": batch,
+        "gflop_per_decision": round(flops / 1e9, 4),
+        "achieved_gflops": round(flops / 1e9 / median, 3),
+        "repeats": repeats,
+        "candidates": cfg.planner.candidates,
+        "horizon": cfg.planner.horizon,
+        "iterations": cfg.planner.iterations,
+        "components": cfg.planner.components,
+        "feat_dim": wm.feat_dim,
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wmrmoe bench planner", description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="method preset (default: cpu)")
+    p.add_argument("--batch", type=int, default=1, help="environments planned together, B (default: 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device (default: cpu)")
+    p.add_argument("--repeats", type=int, default=None, help="timed decisions (default: 50; paper: 5)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed decisions first (default: 3)")
+    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="config override")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--"]:  # `wmrmoe bench planner -- --preset cpu`: the CLI passes the separator on
+        argv = argv[1:]
+    args = build_parser().parse_args(argv)
+    try:
+        if args.batch < 1 or args.threads < 1:
+            raise ConfigError("--batch and --threads must be >= 1.")
+        cfg = MethodConfig.from_preset(args.preset, _overrides(args.overrides))
+    except ConfigError as exc:
+        print(f"wmrmoe bench planner: error: {exc}", file=sys.stderr)
+        return 2
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("wmrmoe bench planner: error: --device cuda but no CUDA device is visible.", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    repeats = args.repeats if args.repeats is not None else (5 if args.preset == "paper" else 50)
+    record = run(cfg, args.batch, device, max(1, repeats), max(0, args.warmup))
+    peak = matmul_peak_gflops(device, n=4096 if device.type == "cuda" else 1024)
+    record |= {
+        "threads": args.threads,
+        "matmul_peak_gflops": round(peak, 2),
+        "fraction_of_peak": round(record["achieved_gflops"] / peak, 5),
+        "preset": args.preset,
+        "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
+        "torch": torch.__version__,
+    }
+    if args.json:
+        print(json.dumps(record))
+    else:
+        for k, v in record.items():
+            print(f"{k:>20}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""The acting side of WM-RMoE for B environments: posterior update, then plan (or prefill).
+
+One call of :meth:`Agent.step` is one control step of paper Fig. 1: the RSSM posterior absorbs the
+new observation, the router splits the candidate budget, GMM-CCEM plans in latent space, the first
+action of the best plan is executed, and the final GMM is kept as the next step's memory expert.
+Both the RLlib RLModule (training, on the env runners) and the evaluation policy (single env) call
+this, so what is evaluated is exactly what was trained.
+
+The agent state is a flat dict of tensors with leading dim B (RLlib keeps it per env between
+steps): the RSSM ``deter`` and ``stoch``, ``prev_action``, and the planner memory (``mem_*``).
+
+Modes: ``"plan"`` (GMM-CCEM), ``"rule"`` (the IDM-MOBIL expert plus Gaussian noise: the prefill
+policy before the world model has trained) and ``"random"`` (uniform actions). Every mode updates
+the posterior, so switching modes mid-episode is seamless.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+from wmrmoe_ray.core.config import MethodConfig, MethodParts
+from wmrmoe_ray.core.experts import PlannerMemory
+from wmrmoe_ray.core.planner import plan
+from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
+
+Mode = Literal["plan", "rule", "random"]
+
+TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
+    # what the learner needs for router distillation (eq. L_gate), per step
+    "planned": (),  # 1 where the planner acted (the other columns are meaningful only there)
+    "g_summary": (summary_dim(),),  # router input G_{t-1}
+    "u_prev": (),  # router input U_{t-1} / (H A)
+    "elite_share": (N_EXPERTS,),  # y_raw
+    "uncertainty": (),  # U_t / (H A), the input of sigma(U_t)
+    "advantage": (),  # A_raw
+    # episode metrics
+    "router_weights": (N_EXPERTS,),
+    "feasible_frac": (),
+    "fallback": (),
+    "plan_cost": (),
+}
+
+
+class Agent:
+    """Acting with the parts of :func:`wmrmoe_ray.core.config.build_parts`."""
+
+    def __init__(self, parts: MethodParts, cfg: MethodConfig) -> None:
+        self.parts = parts
+        self.cfg = cfg
+        self.device = parts.world_model.device
+
+    def _critic(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        expert = self.parts.expert
+        return expert.critic_r(feat).squeeze(-1), expert.critic_c(feat).squeeze(-1)
+
+    # -- state ---------------------------------------------------------------------------
+    def initial_state(self, batch: int) -> dict[str, torch.Tensor]:
+        wm, pc = self.parts.world_model, self.cfg.planner
+        latent = wm.initial_state(batch)
+        memory = PlannerMemory.initial(
+            batch, pc.horizon, pc.action_dim, pc.n_components, pc.init_std, device=self.device
+        )
+        state = {
+            "deter": latent["deter"].clone(),
+            "stoch": latent["stoch"].clone(),
+            "prev_action": torch.zeros(batch, pc.action_dim, device=self.device),
+        }
+        state.update({f"mem_{k}": v.clone() for k, v in memory.as_dict().items()})
+        state["mem_valid"] = state["mem_valid"].float()
+        return state
+
+    # -- one step ------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(
+        self,
+        state: dict[str, torch.Tensor],
+        obs: torch.Tensor,
+        is_first: torch.Tensor,
+        *,
+        lagrange_lambda: float,
+        generator: torch.Generator,
+        mode: Mode = "plan",
+        noise: float = 0.0,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """``obs (B, D)``, ``is_first (B,)`` -> ``(action (B, A), next state, trace columns)``."""
+        wm, parts = self.parts.world_model, self.parts
+        B = obs.shape[0]
+        obs = obs.to(self.device, torch.float32)
+        first = is_first.to(self.device).bool().reshape(B)
+        latent = {"deter": state["deter"], "stoch": state["stoch"]}
+        post, _ = wm.obs_step(latent, state["prev_action"], obs, first, generator=generator)
+        memory = PlannerMemory.from_dict(
+            {k[len("mem_") :]: v for k, v in state.items() if k.startswith("mem_")}
+        ).reset(first)
+
+        trace = {k: torch.zeros(B, *shape, device=self.device) for k, shape in TRACE_COLUMNS.items()}
+        if mode == "plan":
+            result = plan(
+                wm,
+                post,
+                obs,
+                self.cfg.planner,
+                generator=generator,
+                actor=parts.expert.actor if self.cfg.planner.use_rl_expert else None,
+                rule=parts.rule,
+                router=None if self.cfg.planner.uniform_router else parts.router,
+                memory=memory,
+                lagrange_lambda=float(lagrange_lambda),
+                critic=self._critic if self.cfg.planner.terminal_value else None,
+            )
+            action, memory, tr = result.action, result.memory, result.trace
+            n = tr.candidate_expert.shape[1]
+            trace.update(
+                planned=torch.ones(B, device=self.device),
+                g_summary=tr.g_summary,
+                u_prev=tr.u_prev,
+                elite_share=tr.elite_share,
+                uncertainty=tr.uncertainty_per_dim,
+                advantage=tr.advantage,
+                router_weights=tr.router_weights,
+                feasible_frac=tr.feasible_count.float() / n,
+                fallback=tr.fallback.float(),
+                plan_cost=tr.plan_cost,
+            )
+        elif mode == "rule":
+            action = parts.rule(obs)
+        elif mode == "random":
+            action = torch.rand(B, self.cfg.planner.action_dim, generator=generator, device=self.device)
+            action = 2.0 * action - 1.0
+        else:
+            raise ValueError(f"unknown agent mode {mode!r}; use plan, rule or random")
+        if noise > 0.0:
+            eps = torch.randn(action.shape, generator=generator, device=self.device)
+            action = action + noise * eps
+        action = action.clamp(-1.0, 1.0)
+
+        next_state = {
+            "deter": post["deter"],
+            "stoch": post["stoch"],
+            "prev_action": action,
+        }
+        mem = memory.as_dict()
+        mem["valid"] = mem["valid"].float()
+        next_state.update({f"mem_{k}": v for k, v in mem.items()})
+        return action, next_state, trace

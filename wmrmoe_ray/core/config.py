@@ -1,0 +1,247 @@
+"""The method's whole configuration and its named presets (DESIGN sec. 6).
+
+:class:`MethodConfig` aggregates every component's frozen config plus the training knobs that the
+RLlib learner and env runners read. :meth:`MethodConfig.from_preset` is strict: an unknown key
+(at any depth) is an error naming the nearest valid key, a bad value an error that says the allowed
+range (``strict_config``).
+
+Presets:
+
+- ``debug``: tiny sizes, runs end to end in seconds; for tests.
+- ``cpu``: one planning decision <= 50 ms on one CPU thread at B = 1 (measured with
+  ``wmrmoe bench planner --preset cpu --json``; figures in docs/PLANNER.md); the default of
+  ``wmrmoe train``.
+- ``paper``: the paper's scale (H = 15, thousands of candidates) for GPU machines and clusters.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, NamedTuple
+
+import torch
+
+from wmrmoe_ray.core.lagrange import Lagrange, LagrangeConfig
+from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT
+from wmrmoe_ray.core.planner import PlannerConfig
+from wmrmoe_ray.core.router import Router, RouterConfig
+from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
+from wmrmoe_ray.core.sac_lag import ExpertConfig, LongTermExpert
+from wmrmoe_ray.core.strict_config import ConfigError, check_range, from_mapping, to_dict
+from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """What the learner and env runners need beyond the components' own settings.
+
+    Batch size B and sequence length T are ``world_model.batch_size`` / ``world_model.seq_len``
+    (the router is distilled on the same replayed sequences); the imagination horizon is
+    ``expert.horizon``; learning rates sit with their component (``world_model.lr``,
+    ``expert.actor_lr`` / ``critic_lr``, ``router.lr``, ``lagrange.lr``).
+    """
+
+    replay_capacity: int = 1_000_000  # env steps kept in the replay buffer
+    training_ratio: float = 64.0  # replayed steps (B * T per update) per env step sampled
+    prefill_steps: int = 5_000  # env steps collected with the prefill policy before the first update
+    prefill_policy: Literal["rule", "random"] = "rule"  # acts until the planner takes over
+    prefill_noise: float = 0.3  # std of Gaussian noise on the prefill policy's action (collisions)
+    planner_start_steps: int = 10_000  # env steps before the planner acts (world model warm by then)
+    explore_noise: float = 0.0  # std of Gaussian noise on the planned action while training
+    lagrange_source: Literal["critic", "episodes"] = "critic"  # J_c of the dual step (lagrange.py)
+    lagrange_every: int = 1  # learner updates per dual step on lambda
+    target_every: int = 1  # learner updates per EMA step of the slow critics
+    router_start_steps: int = 10_000  # env steps before router distillation (needs planner traces)
+    seed: int = 0
+
+    def validate(self) -> None:
+        check_range("training.replay_capacity", self.replay_capacity, 1)
+        check_range("training.training_ratio", self.training_ratio, 0.0, lo_open=True)
+        check_range("training.prefill_steps", self.prefill_steps, 0)
+        check_range("training.prefill_noise", self.prefill_noise, 0.0, 2.0)
+        check_range("training.planner_start_steps", self.planner_start_steps, 0)
+        check_range("training.explore_noise", self.explore_noise, 0.0, 2.0)
+        check_range("training.lagrange_every", self.lagrange_every, 1)
+        check_range("training.target_every", self.target_every, 1)
+        check_range("training.router_start_steps", self.router_start_steps, 0)
+        check_range("training.seed", self.seed, 0)
+        if self.planner_start_steps < self.prefill_steps:
+            raise ConfigError(
+                f"training.planner_start_steps={self.planner_start_steps} is below training.prefill_steps="
+                f"{self.prefill_steps}: the planner would act before the world model has trained; "
+                f"raise planner_start_steps to at least {self.prefill_steps}."
+            )
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Everything WM-RMoE needs: components, planner, router, rule expert, training knobs."""
+
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
+    rule: RuleExpertConfig = field(default_factory=RuleExpertConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+
+    def validate(self) -> None:
+        for part in (self.world_model, self.expert, self.lagrange, self.planner, self.router, self.rule):
+            part.validate()
+        self.training.validate()
+        dims = {
+            "world_model.action_dim": self.world_model.action_dim,
+            "expert.action_dim": self.expert.action_dim,
+            "planner.action_dim": self.planner.action_dim,
+        }
+        if len(set(dims.values())) != 1 or ACTION_DIM not in dims.values():
+            raise ConfigError(
+                f"action dims disagree ({dims}); the CMDP's action is [a, delta]: "
+                f"set all of them to {ACTION_DIM}."
+            )
+        if self.world_model.obs_dim != DEFAULT_LAYOUT.obs_dim:
+            raise ConfigError(
+                f"world_model.obs_dim={self.world_model.obs_dim} but the observation layout has "
+                f"{DEFAULT_LAYOUT.obs_dim} features (core/layout.py); set it to {DEFAULT_LAYOUT.obs_dim}."
+            )
+        if self.training.prefill_steps < self.world_model.seq_len:
+            raise ConfigError(
+                f"training.prefill_steps={self.training.prefill_steps} is shorter than one replayed sequence "
+                f"(world_model.seq_len={self.world_model.seq_len}); raise prefill_steps."
+            )
+
+    # -- loading ---------------------------------------------------------------------------
+    @staticmethod
+    def from_dict(data: Mapping[str, Any] | None) -> MethodConfig:
+        """Strict: unknown keys and bad values raise :class:`ConfigError`."""
+        return from_mapping(MethodConfig, data)
+
+    @staticmethod
+    def from_preset(name: str, overrides: Mapping[str, Any] | None = None) -> MethodConfig:
+        """Preset ``name`` (``debug``, ``cpu``, ``paper``) with nested ``overrides`` merged in."""
+        if name not in PRESETS:
+            near = difflib.get_close_matches(name, list(PRESETS), n=1, cutoff=0.4)
+            hint = f" Did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}.{hint}")
+        return MethodConfig.from_dict(_merge(PRESETS[name], overrides or {}))
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    def replace(self, **changes: Any) -> MethodConfig:
+        return MethodConfig.from_dict(_merge(self.to_dict(), changes))
+
+
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(out[k], v)
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            out[k] = to_dict(v)
+        else:
+            out[k] = v
+    return out
+
+
+class MethodParts(NamedTuple):
+    """The trainable and fixed parts built from a :class:`MethodConfig` (random weights)."""
+
+    world_model: RSSMWorldModel
+    expert: LongTermExpert
+    router: Router
+    rule: RuleExpert
+    lagrange: Lagrange
+
+
+def build_parts(cfg: MethodConfig, device: torch.device | str = "cpu") -> MethodParts:
+    """Build every part of the method from ``cfg`` on ``device``."""
+    wm = RSSMWorldModel(cfg.world_model, device=device)
+    expert = LongTermExpert(wm.feat_dim, cfg.expert, device=device)
+    router = Router(wm.feat_dim, cfg.planner.action_dim, cfg.router).to(device)
+    return MethodParts(wm, expert, router, RuleExpert(DEFAULT_LAYOUT, cfg.rule), Lagrange(cfg.lagrange))
+
+
+# -- presets ------------------------------------------------------------------------------------
+# Only the values that differ from the dataclass defaults; every preset is validated by
+# tests/test_presets.py. Sizes of the cpu preset come from `wmrmoe bench planner` (docs/PLANNER.md).
+PRESETS: dict[str, dict[str, Any]] = {
+    "debug": {
+        "world_model": {
+            "deter": 16,
+            "stoch_groups": 4,
+            "stoch_classes": 4,
+            "hidden": 16,
+            "layers": 1,
+            "head_hidden": 16,
+            "bins": 15,
+            "batch_size": 2,
+            "seq_len": 8,
+        },
+        "expert": {"hidden": 16, "layers": 1, "critic_hidden": 16, "critic_layers": 1, "horizon": 3},
+        "planner": {
+            "horizon": 3,
+            "candidates": 16,
+            "iterations": 2,
+            "elites": 4,
+            "components": 2,
+            "em_iters": 2,
+        },
+        "router": {"hidden": 8},
+        "training": {
+            "replay_capacity": 1_000,
+            "training_ratio": 8.0,
+            "prefill_steps": 16,
+            "planner_start_steps": 16,
+            "router_start_steps": 16,
+        },
+    },
+    "cpu": {
+        "world_model": {
+            "deter": 64,
+            "stoch_groups": 8,
+            "stoch_classes": 8,
+            "hidden": 64,
+            "layers": 2,
+            "head_hidden": 64,
+            "head_layers": 1,
+        },
+        "expert": {"hidden": 64, "critic_hidden": 64},
+        # one refit per decision (the paper's Fig. 8: "a single optimization cycle" per step; the
+        # memory expert carries the optimisation across decisions), 1 s of look-ahead
+        "planner": {
+            "horizon": 10,
+            "candidates": 128,
+            "iterations": 1,
+            "elites": 24,
+            "components": 3,
+            "em_iters": 3,
+        },
+        "router": {"hidden": 32},
+    },
+    "paper": {
+        "world_model": {
+            "deter": 256,
+            "stoch_groups": 32,
+            "stoch_classes": 16,
+            "hidden": 256,
+            "head_hidden": 256,
+            "batch_size": 16,
+            "seq_len": 64,
+        },
+        "expert": {"hidden": 256, "critic_hidden": 256},
+        "planner": {
+            "horizon": 15,
+            "candidates": 2048,
+            "iterations": 4,
+            "elites": 128,
+            "components": 4,
+            "em_iters": 3,
+        },
+        "router": {"hidden": 128},
+    },
+}

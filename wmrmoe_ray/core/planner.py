@@ -1,0 +1,530 @@
+"""GMM-CCEM: GMM-guided constrained cross-entropy planning in latent space (paper Sec. III-C).
+
+:func:`plan` is a pure function of its inputs plus an explicit warm start (``memory``), batched
+over B envs x N candidates, deterministic under a ``torch.Generator`` (given dynamics that are
+deterministic or take ``generator=`` in ``img_step``), and never modifies its inputs. Stages
+(TD-MPC2 ``_plan`` style, commented blocks below):
+
+- Stage I: router weights ``w_t = g(s_t, G_{t-1}, U_{t-1})`` (or uniform) -> candidate split
+  (:func:`wmrmoe_ray.core.router.split_budget`).
+- Stage II: N sequences from the experts' mixture (eq. mixture_dist), rolled out H steps in
+  parallel through the dynamics; ``R = sum_k gamma^k alive_k r_k``, ``C = sum_k gamma_c^k alive_k c_k``
+  with ``alive_k = prod_{j<k} cont_j`` (the step that ends an episode still counts its reward and
+  cost: a collision's cost is paid). Iterations after the first sample the refit GMM.
+- Stage III: feasible iff ``C <= d_H``; elites = the E best returns among the feasible; when fewer
+  than E are feasible, the E lowest costs (SafeDreamer's rule), traced as ``fallback``.
+- Stage IV: EM refit of an M-component diagonal GMM on the elites (warm-started from the previous
+  iteration's GMM, from the memory expert's shifted GMM in the first iteration, else k-means++).
+- After I iterations: execute the first action of the best plan (receding horizon), and
+  ``U_t`` = the KL entropy estimate of the final GMM (eq. U_t, :func:`wmrmoe_ray.core.gmm.entropy_kl`).
+
+Decisions where the paper is silent (docs/PLANNER.md):
+
+- expert of a candidate: in the first iteration the expert that proposed it; later candidates
+  descend from the elites their GMM component was fitted to, and inherit an expert index drawn
+  from that component's responsibility-weighted elite labels (lineage), so the final elite set's
+  expert shares (the distillation target ``y_raw``) credit the experts whose proposals survived;
+- every GMM proposal (memory expert, later iterations) includes its M component means as
+  deterministic candidates; with ``elite_carry`` the previous iteration's elites (with their
+  evaluated return and cost) compete again in the next iteration's elite selection;
+- best plan: the final GMM's M component means are evaluated by one more (B x M) rollout; the
+  best plan is, among them and the final iteration's candidates (which include the sampling GMM's
+  means and the carried elites), the feasible one with the highest return, else the one with the
+  lowest cost. A component mean is an average of elites, so in a unimodal problem it is usually
+  both the best plan and a more precise first action than any single sample; in a multimodal one
+  each mean stays inside its mode. ``execute="top_component"`` instead executes the heaviest final
+  component's mean, a distribution summary like plain CEM's (used to check the mode-averaging
+  claim honestly). Plain CEM (``plain_cem``) fits one Gaussian and executes its final mean, as CEM
+  does; its evaluated return and cost are traced all the same (``plan_return``, ``plan_cost``);
+- ``lagrange_lambda`` enters (a) the optional terminal value ``gamma^H alive_H (v_r - lambda v_c)``
+  added to R when ``terminal_value`` is on and a critic is passed (off by default, as in the
+  paper, whose constraint is the H-step budget), and (b) the traced advantage
+  ``A_raw = J(plan) - mean_n J(first-iteration candidate n)`` with ``J = R - lambda C``.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import torch
+from torch.nn import functional as F
+
+from wmrmoe_ray.core.experts import (
+    EXPERT_NAMES,
+    MEMORY,
+    N_EXPERTS,
+    RL,
+    RULE,
+    PlannerMemory,
+    RuleProposals,
+    gmm_slot_actions,
+    memory_gmm,
+    rl_actions,
+)
+from wmrmoe_ray.core.gmm import GMM, entropy_kl, fit_em, init_kmeanspp, standard_normal
+from wmrmoe_ray.core.layout import ACTION_DIM
+from wmrmoe_ray.core.protocols import LatentActor, LatentDynamics, State, expand_state
+from wmrmoe_ray.core.router import (
+    Router,
+    enabled_mask,
+    masked_uniform,
+    slot_experts,
+    split_budget,
+    summarize_memory,
+)
+from wmrmoe_ray.core.rule_expert import RuleExpert
+from wmrmoe_ray.core.strict_config import ConfigError, check_range
+
+Critic = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""``feat (..., F) -> (v_r (...), v_c (...))``: reward and cost values for the terminal value."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """GMM-CCEM settings (paper Sec. III-C); action units are the normalised [-1, 1] ones."""
+
+    horizon: int = 15  # H [steps at 10 Hz] (paper: 5/10/15/20, 15 best)
+    candidates: int = 1024  # N sequences per iteration (paper: "thousands")
+    iterations: int = 4  # I (SafeDreamer 6, OmniSafe 5, TD-MPC2 6)
+    elites: int = 64  # E (SafeDreamer 50, OmniSafe and TD-MPC2 64)
+    components: int = 4  # M of the GMM
+    em_iters: int = 3  # EM iterations per refit (warm-started)
+    action_dim: int = ACTION_DIM  # A
+    gamma: float = 0.99  # reward discount
+    gamma_c: float = 1.0  # gamma_c of the feasibility check (paper: in (0, 1])
+    cost_budget: float = 1.5  # d_H: budget of the discounted H-step cost [cost units]; a collision costs 5
+    init_std: float = 0.5  # prior std of the memory expert; also the cap of every GMM std
+    min_std: float = 0.05  # floor of every GMM std (the variance floor of EM)
+    memory_perturb_std: float = 0.1  # memory expert: std added in quadrature to the shifted GMM
+    memory_weight_floor: float = 0.05  # memory expert: mixing weights pulled toward uniform by this
+    rule_imagined: Literal["decoded", "hold"] = "decoded"  # rule expert after step 0 (experts.py)
+    imagine_sample: bool = True  # sample latents in imagination (False: their mode), if supported
+    elite_carry: bool = True  # previous iteration's elites compete again
+    execute: Literal["best_plan", "top_component"] = "best_plan"  # GMM-CCEM's executed action
+    terminal_value: bool = False  # add gamma^H (v_r - lambda v_c) at the horizon (needs critic=)
+    uniform_router: bool = False  # ablation "w/o Router": uniform weights over the enabled experts
+    use_rl_expert: bool = True  # ablation "w/o RL Expert" when false
+    use_memory_expert: bool = True  # ablation "w/o GMM Expert" when false
+    use_rule_expert: bool = True  # ablation "w/o Rule Expert" when false
+    plain_cem: bool = False  # one Gaussian, executes its final mean (the CEM baseline)
+
+    def validate(self) -> None:
+        check_range("planner.horizon", self.horizon, 1, 200)
+        check_range("planner.candidates", self.candidates, 2)
+        check_range("planner.iterations", self.iterations, 1, 100)
+        check_range("planner.em_iters", self.em_iters, 1, 100)
+        check_range("planner.action_dim", self.action_dim, 1)
+        check_range("planner.components", self.components, 1, 64)
+        check_range("planner.elites", self.elites, 1)
+        if self.elites > self.candidates:
+            raise ConfigError(
+                f"planner.elites={self.elites} exceeds planner.candidates={self.candidates}; "
+                f"lower elites (e.g. {max(1, self.candidates // 8)}) or raise candidates."
+            )
+        if self.n_components > self.elites:
+            raise ConfigError(
+                f"planner.components={self.components} exceeds planner.elites={self.elites}: EM cannot "
+                "fit more components than elites; raise elites or lower components."
+            )
+        check_range("planner.gamma", self.gamma, 0.0, 1.0, lo_open=True)
+        check_range("planner.gamma_c", self.gamma_c, 0.0, 1.0, lo_open=True)
+        check_range("planner.cost_budget", self.cost_budget, 0.0)
+        check_range("planner.init_std", self.init_std, 0.0, 2.0, lo_open=True)
+        check_range("planner.min_std", self.min_std, 0.0, self.init_std, lo_open=True)
+        check_range("planner.memory_perturb_std", self.memory_perturb_std, 0.0, 2.0)
+        check_range("planner.memory_weight_floor", self.memory_weight_floor, 0.0, 1.0, hi_open=True)
+        if not (self.use_rl_expert or self.use_memory_expert or self.use_rule_expert):
+            raise ConfigError(
+                "planner: every expert is disabled (use_rl_expert, use_memory_expert, use_rule_expert); "
+                "enable at least one."
+            )
+
+    @property
+    def n_components(self) -> int:
+        """M actually fitted: 1 for plain CEM."""
+        return 1 if self.plain_cem else self.components
+
+    def enabled(self, device: torch.device | str = "cpu") -> torch.Tensor:
+        """(K,) bool: which experts propose candidates (RL, MEMORY, RULE)."""
+        return enabled_mask(self.use_rl_expert, self.use_memory_expert, self.use_rule_expert, device)
+
+
+class PlanTrace(NamedTuple):
+    """Everything one decision leaves for distillation, metrics and figures (per env)."""
+
+    router_weights: torch.Tensor  # (B, K) router output (uniform under the ablation)
+    budget: torch.Tensor  # (B, K) long: first-iteration candidates per expert
+    g_summary: torch.Tensor  # (B, 2A+3) router input from G_{t-1}
+    u_prev: torch.Tensor  # (B,) router input U_{t-1} / (H A)
+    uncertainty: torch.Tensor  # (B,) U_t [nats] of the final GMM (eq. U_t)
+    uncertainty_per_dim: torch.Tensor  # (B,) U_t / (H A): the input of sigma(U_t)
+    elite_expert: torch.Tensor  # (B, E) long: expert (lineage) of each final elite
+    elite_share: torch.Tensor  # (B, K) y_raw of eq. target_rectification (raw distillation target)
+    elite_first_actions: torch.Tensor  # (B, E, A)
+    feasible_count: torch.Tensor  # (B,) long: feasible among the final iteration's N candidates
+    fallback: torch.Tensor  # (B,) bool: final elites were the lowest-cost ones (< E feasible in the pool)
+    fallback_iterations: torch.Tensor  # (B,) long: iterations that took the fallback
+    gmm_weights: torch.Tensor  # (B, M)
+    gmm_means: torch.Tensor  # (B, M, H, A)
+    gmm_stds: torch.Tensor  # (B, M, H, A)
+    candidate_first_actions: torch.Tensor  # (B, N, A): first iteration (the experts' proposals)
+    candidate_expert: torch.Tensor  # (B, N) long: expert of each first-iteration candidate
+    plan_return: torch.Tensor  # (B,) R of the executed plan (evaluated in the model)
+    plan_cost: torch.Tensor  # (B,) C of the executed plan
+    plan_feasible: torch.Tensor  # (B,) bool: plan_cost <= d_H
+    advantage: torch.Tensor  # (B,) A_raw = J(plan) - mean J(first-iteration candidates), J = R - lambda C
+    plan: torch.Tensor  # (B, H, A): the sequence whose first action is executed
+
+    def metrics(self) -> dict[str, float]:
+        """``planner/...`` means over the batch."""
+        n = self.candidate_expert.shape[1]
+        out = {
+            "planner/feasible_frac": float(self.feasible_count.float().mean() / n),
+            "planner/fallback": float(self.fallback.float().mean()),
+            "planner/uncertainty": float(self.uncertainty.mean()),
+            "planner/uncertainty_per_dim": float(self.uncertainty_per_dim.mean()),
+            "planner/plan_return": float(self.plan_return.mean()),
+            "planner/plan_cost": float(self.plan_cost.mean()),
+            "planner/plan_feasible": float(self.plan_feasible.float().mean()),
+            "planner/advantage": float(self.advantage.mean()),
+        }
+        for k, name in enumerate(EXPERT_NAMES):
+            out[f"planner/w_{name}"] = float(self.router_weights[:, k].mean())
+            out[f"planner/elite_share_{name}"] = float(self.elite_share[:, k].mean())
+        return out
+
+
+class PlanResult(NamedTuple):
+    action: torch.Tensor  # (B, A) in [-1, 1]: execute this
+    memory: PlannerMemory  # warm start for the next decision (final GMM, U_t)
+    trace: PlanTrace
+
+
+@functools.lru_cache(maxsize=32)
+def _step_kwargs(cls: type) -> tuple[bool, bool]:
+    params = inspect.signature(cls.img_step).parameters  # type: ignore[attr-defined]
+    return "generator" in params, "sample" in params
+
+
+def _img_step(
+    dynamics: LatentDynamics, state: State, action: torch.Tensor, generator: torch.Generator, sample: bool
+) -> State:
+    """``img_step`` with our generator (and sampling mode) where the dynamics take them."""
+    has_gen, has_sample = _step_kwargs(type(dynamics))
+    kwargs: dict[str, object] = {}
+    if has_gen:
+        kwargs["generator"] = generator
+    if has_sample:
+        kwargs["sample"] = sample
+    return dynamics.img_step(state, action, **kwargs)  # type: ignore[call-arg]
+
+
+def _best_index(ret: torch.Tensor, cost: torch.Tensor, budget: float) -> torch.Tensor:
+    """(B,) index of the highest return among the feasible, else of the lowest cost."""
+    feasible = cost <= budget
+    any_feasible = feasible.any(-1, keepdim=True)
+    score = torch.where(any_feasible, torch.where(feasible, ret, torch.full_like(ret, -torch.inf)), -cost)
+    return score.argmax(-1)
+
+
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[b, idx[b, e]]`` for x (B, P, ...) and idx (B, E) -> (B, E, ...)."""
+    shape = idx.shape + x.shape[2:]
+    return torch.gather(x, 1, idx.reshape(*idx.shape, *([1] * (x.dim() - 2))).expand(shape))
+
+
+def _rollout(
+    dynamics: LatentDynamics,
+    state: State,
+    open_actions: torch.Tensor,
+    expert: torch.Tensor | None,
+    *,
+    cfg: PlannerConfig,
+    generator: torch.Generator,
+    obs: torch.Tensor,
+    actor: LatentActor | None,
+    rule: RuleProposals | None,
+    rule_noise: torch.Tensor | None,
+    critic: Critic | None,
+    lagrange_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stage II: roll (B, N, H, A) candidates out; closed-loop slots act from their expert.
+
+    Returns the actions actually taken (B, N, H, A), R (B, N) and C (B, N).
+    """
+    B, N, H, A = open_actions.shape
+    s = expand_state(state, N)
+    seq = open_actions.reshape(B * N, H, A)
+    feat = dynamics.features(s)
+    rl_idx = rule_idx = None
+    rule_mean = torch.empty(0)
+    if expert is not None:
+        flat = expert.reshape(-1)
+        if cfg.use_rl_expert:
+            rl_idx = (flat == RL).nonzero().squeeze(-1)
+            rl_idx = rl_idx if rl_idx.numel() else None
+        if cfg.use_rule_expert:
+            rule_idx = (flat == RULE).nonzero().squeeze(-1)
+            if rule_idx.numel():
+                assert rule is not None and rule_noise is not None
+                rule_mean = rule.first_mean(obs).index_select(0, rule_idx // N)
+            else:
+                rule_idx = None
+    alive = torch.ones(B * N, device=feat.device, dtype=feat.dtype)
+    ret = torch.zeros_like(alive)
+    cost = torch.zeros_like(alive)
+    taken = []
+    for k in range(H):
+        a = seq[:, k]
+        if rl_idx is not None:
+            assert actor is not None
+            a = a.index_copy(0, rl_idx, rl_actions(actor, feat.index_select(0, rl_idx), generator))
+        if rule_idx is not None:
+            assert rule is not None and rule_noise is not None
+            if k > 0:
+                rule_mean = rule.imagined_mean(dynamics, feat.index_select(0, rule_idx), rule_mean)
+            a_rule = (rule_mean + rule.std * rule_noise[rule_idx, k]).clamp(-1.0, 1.0)
+            a = a.index_copy(0, rule_idx, a_rule)
+        taken.append(a)
+        s = _img_step(dynamics, s, a, generator, cfg.imagine_sample)
+        feat = dynamics.features(s)
+        pred = dynamics.predict(feat)
+        ret = ret + (cfg.gamma**k) * alive * pred.reward
+        cost = cost + (cfg.gamma_c**k) * alive * pred.cost
+        alive = alive * pred.cont
+    if cfg.terminal_value and critic is not None:
+        v_r, v_c = critic(feat)
+        ret = ret + (cfg.gamma**H) * alive * (v_r - lagrange_lambda * v_c)
+    return torch.stack(taken, 1).reshape(B, N, H, A), ret.reshape(B, N), cost.reshape(B, N)
+
+
+@torch.no_grad()
+def plan(
+    dynamics: LatentDynamics,
+    state: State,
+    obs: torch.Tensor,
+    cfg: PlannerConfig,
+    *,
+    generator: torch.Generator,
+    actor: LatentActor | None = None,
+    rule: RuleExpert | None = None,
+    router: Router | None = None,
+    memory: PlannerMemory | None = None,
+    lagrange_lambda: float = 0.0,
+    critic: Critic | None = None,
+) -> PlanResult:
+    """One GMM-CCEM decision for B envs (module docstring).
+
+    Args:
+        dynamics: the world model (:class:`LatentDynamics`).
+        state: current latent state, every tensor ``(B, ...)`` (the posterior after ``o_t``).
+        obs: ``(B, D)`` the real normalised observation ``o_t`` (the rule expert's first step).
+        cfg: planner settings (ablation switches included).
+        generator: all randomness is drawn from it (and passed to ``img_step`` if it takes one).
+        actor: the long-term expert's policy; required when ``cfg.use_rl_expert``.
+        rule: the IDM-MOBIL expert; required when ``cfg.use_rule_expert``.
+        router: the gating network; required unless ``cfg.uniform_router``.
+        memory: the previous decision's :class:`PlannerMemory` (None or invalid entries: prior).
+        lagrange_lambda: lambda >= 0 (terminal value and advantage; module docstring).
+        critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
+    """
+    # -- checks ---------------------------------------------------------------------------------
+    if cfg.use_rl_expert and actor is None:
+        raise ValueError("planner: use_rl_expert is on but no actor was passed (actor=...), or set it off")
+    if cfg.use_rule_expert and rule is None:
+        raise ValueError(
+            "planner: use_rule_expert is on but no rule expert was passed (rule=...), or set it off"
+        )
+    if not cfg.uniform_router and router is None:
+        raise ValueError("planner: pass router=..., or set uniform_router=True (the 'w/o Router' ablation)")
+    if cfg.terminal_value and critic is None:
+        raise ValueError("planner: terminal_value is on but no critic was passed (critic=...)")
+    if not lagrange_lambda >= 0.0:
+        raise ValueError(f"planner: lagrange_lambda must be >= 0, got {lagrange_lambda}")
+    feat0 = dynamics.features(state)
+    B = feat0.shape[0]
+    assert obs.shape[0] == B, f"obs batch {obs.shape[0]} != state batch {B}"
+    H, A, N, E, M = cfg.horizon, cfg.action_dim, cfg.candidates, cfg.elites, cfg.n_components
+    D = H * A
+    dev, dt = feat0.device, feat0.dtype
+    var_floor, var_ceil = cfg.min_std**2, cfg.init_std**2
+    enabled = cfg.enabled(dev)
+    rule_prop = RuleProposals(rule, cfg.rule_imagined) if (cfg.use_rule_expert and rule is not None) else None
+    rows = torch.arange(B, device=dev)
+
+    # -- Stage I: router weights -> candidate split -----------------------------------------------
+    g_summary = summarize_memory(memory, B, A, dev, dt)
+    u_prev = torch.zeros(B, device=dev, dtype=dt)
+    if memory is not None:
+        u_prev = torch.where(memory.valid.to(dev), memory.uncertainty_per_dim.to(dev, dt), u_prev)
+    if cfg.uniform_router or router is None:
+        weights = masked_uniform(B, enabled, dt).to(dev)
+        min_share = 0.0
+    else:
+        weights = router(feat0, g_summary, u_prev, enabled)
+        min_share = router.cfg.min_share
+    budget = split_budget(weights, N, min_share, enabled)
+    expert0, pos0 = slot_experts(budget)
+
+    # -- Stage II (first iteration): proposals from the experts' mixture, rolled out -------------
+    mem_gmm = memory_gmm(
+        memory if cfg.use_memory_expert else None,
+        batch=B,
+        horizon=H,
+        action_dim=A,
+        components=M,
+        init_std=cfg.init_std,
+        perturb_std=cfg.memory_perturb_std,
+        weight_floor=cfg.memory_weight_floor,
+        device=dev,
+        dtype=dt,
+    )
+    pos_mem = torch.where(expert0 == MEMORY, pos0, torch.full_like(pos0, mem_gmm.n_components))
+    x_mem, _ = gmm_slot_actions(mem_gmm, pos_mem, generator)
+    rule_noise = standard_normal((B * N, H, A), generator, feat0)
+    acts, ret, cost = _rollout(
+        dynamics,
+        state,
+        x_mem.reshape(B, N, H, A),
+        expert0,
+        cfg=cfg,
+        generator=generator,
+        obs=obs,
+        actor=actor,
+        rule=rule_prop,
+        rule_noise=rule_noise,
+        critic=critic,
+        lagrange_lambda=lagrange_lambda,
+    )
+    labels = expert0
+    first_acts, first_ret, first_cost = acts[:, :, 0], ret, cost
+    carry: tuple[torch.Tensor, ...] | None = None
+    gmm: GMM | None = None
+    fallback_iters = torch.zeros(B, dtype=torch.long, device=dev)
+    comp_label = torch.empty(0)  # (B, M, K) expert shares per GMM component (lineage)
+
+    for it in range(cfg.iterations):
+        if it > 0:
+            # -- Stage II (later iterations): sample the refit GMM, labels by lineage -----------
+            assert gmm is not None
+            pos = torch.arange(N, device=dev).expand(B, N)
+            x, comp = gmm_slot_actions(gmm, pos, generator)
+            probs = torch.gather(comp_label, 1, comp[..., None].expand(B, N, N_EXPERTS))
+            labels = torch.multinomial(
+                probs.reshape(B * N, N_EXPERTS).to(generator.device), 1, generator=generator
+            ).reshape(B, N)
+            labels = labels.to(dev)
+            acts, ret, cost = _rollout(
+                dynamics,
+                state,
+                x.reshape(B, N, H, A),
+                None,
+                cfg=cfg,
+                generator=generator,
+                obs=obs,
+                actor=None,
+                rule=None,
+                rule_noise=None,
+                critic=critic,
+                lagrange_lambda=lagrange_lambda,
+            )
+
+        # -- Stage III: constraint check and elite selection -------------------------------------
+        pool_x, pool_r, pool_c, pool_l = acts.reshape(B, N, D), ret, cost, labels
+        if carry is not None:
+            pool_x = torch.cat([pool_x, carry[0]], 1)
+            pool_r = torch.cat([pool_r, carry[1]], 1)
+            pool_c = torch.cat([pool_c, carry[2]], 1)
+            pool_l = torch.cat([pool_l, carry[3]], 1)
+        feasible = pool_c <= cfg.cost_budget
+        n_feasible = feasible[:, :N].sum(-1)  # among this iteration's N fresh candidates (traced)
+        enough = feasible.sum(-1) >= E
+        score = torch.where(
+            enough[:, None], torch.where(feasible, pool_r, torch.full_like(pool_r, -torch.inf)), -pool_c
+        )
+        top = score.topk(E, dim=-1).indices  # (B, E)
+        fallback = ~enough
+        fallback_iters = fallback_iters + fallback.long()
+        elite_x, elite_l = _take(pool_x, top), _take(pool_l, top)
+        if cfg.elite_carry:
+            carry = (elite_x, _take(pool_r, top), _take(pool_c, top), elite_l)
+
+        # -- Stage IV: EM refit of the M-component GMM on the elites ---------------------------
+        if gmm is None:
+            init = init_kmeanspp(elite_x, M, generator=generator, var_floor=var_floor, var_ceil=var_ceil)
+            if cfg.use_memory_expert and memory is not None and mem_gmm.n_components == M:
+                init = mem_gmm.select(memory.valid.to(dev), init)
+        else:
+            init = gmm
+        gmm, resp = fit_em(
+            elite_x, init, iters=cfg.em_iters, var_floor=var_floor, var_ceil=var_ceil, min_mass=0.5 / E
+        )
+        onehot = F.one_hot(elite_l, N_EXPERTS).to(dt)  # (B, E, K)
+        # smoothing only over enabled experts: an ablated expert never gets a lineage label
+        prior = enabled.to(dt) / enabled.sum()
+        comp_label = (torch.einsum("bem,bek->bmk", resp, onehot) + 1e-6 * prior) / (
+            resp.sum(1)[..., None] + 1e-6
+        )
+
+    # -- receding horizon: evaluate the final GMM's means, pick the plan, U_t -----------------------
+    assert gmm is not None
+    mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
+    _, mean_r, mean_c = _rollout(
+        dynamics,
+        state,
+        mean_x.reshape(B, M, H, A),
+        None,
+        cfg=cfg,
+        generator=generator,
+        obs=obs,
+        actor=None,
+        rule=None,
+        rule_noise=None,
+        critic=critic,
+        lagrange_lambda=lagrange_lambda,
+    )
+    cand_x = torch.cat([pool_x, mean_x], 1)
+    cand_r, cand_c = torch.cat([pool_r, mean_r], 1), torch.cat([pool_c, mean_c], 1)
+    n_pool = pool_x.shape[1]
+    best = _best_index(cand_r, cand_c, cfg.cost_budget)
+    if cfg.plain_cem:
+        chosen = torch.full_like(best, n_pool)  # CEM executes its final mean, evaluated or not
+    elif cfg.execute == "top_component":
+        chosen = n_pool + gmm.weights.argmax(-1)
+    else:
+        chosen = best
+    plan_seq = cand_x[rows, chosen].reshape(B, H, A)
+    plan_r, plan_c = cand_r[rows, chosen], cand_c[rows, chosen]
+    uncertainty = entropy_kl(gmm)
+    j_first = first_ret - lagrange_lambda * first_cost
+    advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
+    new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
+    trace = PlanTrace(
+        router_weights=weights,
+        budget=budget,
+        g_summary=g_summary,
+        u_prev=u_prev,
+        uncertainty=uncertainty,
+        uncertainty_per_dim=uncertainty / D,
+        elite_expert=elite_l,
+        elite_share=onehot.mean(1),
+        elite_first_actions=elite_x.reshape(B, E, H, A)[:, :, 0],
+        feasible_count=n_feasible,
+        fallback=fallback,
+        fallback_iterations=fallback_iters,
+        gmm_weights=gmm.weights,
+        gmm_means=gmm.means.reshape(B, M, H, A),
+        gmm_stds=gmm.variances.sqrt().reshape(B, M, H, A),
+        candidate_first_actions=first_acts,
+        candidate_expert=expert0,
+        plan_return=plan_r,
+        plan_cost=plan_c,
+        plan_feasible=plan_c <= cfg.cost_budget,
+        advantage=advantage,
+        plan=plan_seq,
+    )
+    return PlanResult(plan_seq[:, 0], new_memory, trace)

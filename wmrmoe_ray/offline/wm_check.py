@@ -1,0 +1,661 @@
+"""World-model offline check (issue 4 item 9): open-loop prediction quality on held-out episodes.
+
+``wmrmoe wm-check --out DIR [--steps 25000] [--train-updates 3000] [--seed 0]``
+
+1. collects training and held-out episodes (disjoint seeds) with the rule expert plus exploration
+   noise (:mod:`wmrmoe_ray.offline.collect`), or reads them from ``--data DIR``;
+2. trains the RSSM (:mod:`wmrmoe_ray.core.world_model`) on the training episodes;
+3. for every start point ``t`` of every held-out episode: the posterior is filtered over
+   ``o_0..o_t``, then ``H`` steps are imagined under the *real* actions ``a_t..a_{t+H-1}``; the
+   predicted ``H``-step discounted cost is ``mean_samples sum_k gamma_c^k (prod_{j<k} cont_j) c_k``
+   (wmrmoe_ray.core.returns.discounted_sum, truncated by the predicted continuation);
+4. the real figure is ``sum_k gamma_c^k c_{t+1+k}`` up to the episode's end; start points whose
+   window runs into the time limit (truncation, not termination) are left out;
+5. reports the Spearman rank correlation between predicted and real discounted cost and the AUROC
+   of "a collision within H steps" scored by the predicted discounted cost, for the world model
+   and for a constant-velocity kinematic reference (every observed vehicle and the ego extrapolated
+   at constant velocity from ``o_t``; cost = the env's own DRF on the extrapolated scene plus
+   ``c_col`` on box overlap, ``c_out`` beyond a road edge, truncated at the first such event).
+
+Targets (issue 4 acceptance): Spearman >= 0.7, AUROC >= 0.9, after training on >= 20 000 steps.
+``gamma_c = 0.97`` by default: over H = 15 the last step still weighs 0.65, so late events count.
+Writes ``results.json``, ``results.md``, ``world_model.pt`` (and the collected Parquet files) in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = {"spearman": 0.7, "auroc": 0.9}
+MIN_TRAIN_STEPS = 20_000
+RESULT_FILES = ("results.json", "results.md", "world_model.pt")
+
+
+class UsageError(ValueError):
+    pass
+
+
+# -- arguments ----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wmrmoe wm-check", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--steps", type=int, default=60_000, help="training transitions to collect (%(default)s)")
+    p.add_argument("--eval-steps", type=int, default=20_000, help="held-out transitions (%(default)s)")
+    p.add_argument("--data", default=None, help="directory with train.parquet and heldout.parquet to reuse")
+    p.add_argument("--train-updates", type=int, default=3_000, help="world-model updates (%(default)s)")
+    p.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        help="stop training after this many seconds (default: none)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="collection and training seed 0..999 (%(default)s)")
+    p.add_argument("--workers", type=int, default=1, help="collection processes (%(default)s)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for training (%(default)s)")
+    p.add_argument("--horizon", type=int, default=15, help="open-loop horizon H (%(default)s)")
+    p.add_argument("--gamma-c", type=float, default=0.97, help="cost discount gamma_c (%(default)s)")
+    p.add_argument("--samples", type=int, default=8, help="latent samples per start point (%(default)s)")
+    p.add_argument("--eval-stride", type=int, default=1, help="use every k-th start point (%(default)s)")
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=200,
+        help="episode resamples for 95 %% intervals, 0: none (%(default)s)",
+    )
+    p.add_argument(
+        "--model",
+        default=None,
+        help="world_model.pt of an earlier run: evaluate it, no training (needs --data)",
+    )
+    p.add_argument(
+        "--set", dest="wm_set", action="append", metavar="KEY=VALUE", help="WorldModelConfig override"
+    )
+    p.add_argument(
+        "--collect-set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="CollectConfig override (env.X=... for env)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. deter=64).")
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(raw) if raw else ""
+    return out
+
+
+def prepare(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate everything before any work; returns the resolved configs."""
+    from wmrmoe_ray.core.strict_config import from_mapping
+    from wmrmoe_ray.core.world_model import WorldModelConfig
+    from wmrmoe_ray.offline.collect import MAX_SEED, CollectConfig
+
+    checks = [
+        (args.steps >= 1, f"--steps {args.steps}: give at least 1 (the acceptance run needs >= 20000)."),
+        (args.eval_steps >= 1, f"--eval-steps {args.eval_steps}: give at least 1."),
+        (args.train_updates >= 1, f"--train-updates {args.train_updates}: give at least 1."),
+        (args.time_budget is None or args.time_budget > 0, "--time-budget must be > 0 seconds."),
+        (0 <= args.seed <= MAX_SEED, f"--seed {args.seed}: use 0..{MAX_SEED}."),
+        (args.workers >= 1, "--workers must be >= 1."),
+        (args.threads >= 1, "--threads must be >= 1."),
+        (1 <= args.horizon <= 100, f"--horizon {args.horizon}: use 1..100."),
+        (0.0 < args.gamma_c <= 1.0, f"--gamma-c {args.gamma_c}: use a value in (0, 1]."),
+        (args.samples >= 1, "--samples must be >= 1."),
+        (args.eval_stride >= 1, "--eval-stride must be >= 1."),
+        (args.bootstrap >= 0, "--bootstrap must be >= 0."),
+        (
+            args.model is None or args.data is not None,
+            "--model needs --data (the episodes it is evaluated on).",
+        ),
+        (args.model is None or not args.wm_set, "--model brings its own config; drop --set."),
+        (args.model is None or Path(args.model).is_file(), f"--model {args.model} is not a file."),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise UsageError(msg)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; pass a directory.")
+    existing = [f for f in RESULT_FILES if (out / f).exists()]
+    if existing and not args.overwrite:
+        raise UsageError(f"--out {out} already holds {', '.join(existing)}; pass --overwrite or another dir.")
+    data = None
+    if args.data is not None:
+        data = Path(args.data)
+        missing = [f for f in ("train.parquet", "heldout.parquet") if not (data / f).exists()]
+        if missing:
+            raise UsageError(f"--data {data} lacks {', '.join(missing)} (written by an earlier wm-check).")
+    wm_cfg = from_mapping(WorldModelConfig, _assignments(args.wm_set, "--set"))
+    collect_cfg = from_mapping(CollectConfig, _assignments(args.collect_set, "--collect-set"))
+    return {"out": out, "data": data, "wm": wm_cfg, "collect": collect_cfg}
+
+
+# -- data -------------------------------------------------------------------------------------------
+def episodes_from_table(path: Path) -> list[dict[str, np.ndarray]]:
+    """Parquet rows -> per-episode arrays, in file order."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path).to_pydict()
+    ep_ids = np.asarray(table["episode"])
+    bounds = np.flatnonzero(np.diff(ep_ids)) + 1
+    out = []
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_ids)], strict=True):
+        out.append(
+            {
+                "obs": np.asarray(table["obs"][lo:hi], dtype=np.float32),
+                "prev_action": np.asarray(table["prev_action"][lo:hi], dtype=np.float32),
+                "action": np.asarray(table["action"][lo:hi], dtype=np.float32),
+                "reward": np.asarray(table["reward"][lo:hi], dtype=np.float32),
+                "cost": np.asarray(table["cost"][lo:hi], dtype=np.float32),
+                "cont": np.asarray(table["cont"][lo:hi], dtype=np.float32),
+                "is_first": np.asarray(table["is_first"][lo:hi], dtype=bool),
+                "crashed": np.asarray(table["crashed"][lo:hi], dtype=bool),
+                "offroad": np.asarray(table["offroad"][lo:hi], dtype=bool),
+            }
+        )
+    return out
+
+
+def episode_stats(episodes: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    return {
+        "episodes": len(episodes),
+        "steps": int(sum(len(e["obs"]) - 1 for e in episodes)),
+        "collisions": int(sum(e["crashed"][-1] for e in episodes)),
+        "road_departures": int(sum(e["offroad"][-1] and not e["crashed"][-1] for e in episodes)),
+        "cost_ge_1_steps": int(sum((e["cost"] >= 1).sum() for e in episodes)),
+    }
+
+
+# -- training ---------------------------------------------------------------------------------------
+def train_world_model(
+    wm: Any,
+    episodes: list[dict[str, np.ndarray]],
+    updates: int,
+    time_budget: float | None,
+    seed: int,
+    progress: bool,
+) -> dict[str, Any]:
+    """Adam on uniformly sampled ``(B, T)`` windows of the concatenated training episodes."""
+    import torch
+    from tqdm import tqdm
+
+    cfg = wm.cfg
+    keys = ("obs", "prev_action", "reward", "cost", "cont", "is_first")
+    stream = {k: torch.as_tensor(np.concatenate([e[k] for e in episodes])) for k in keys}
+    n = stream["obs"].shape[0]
+    t_len = min(cfg.seq_len, n)
+    opt = torch.optim.Adam(wm.parameters(), lr=cfg.lr, eps=cfg.eps)
+    g = torch.Generator().manual_seed(seed)
+    offsets = torch.arange(t_len)
+    history: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    done = 0
+    bar = tqdm(total=updates, desc="train world model", disable=not progress)
+    window: list[dict[str, float]] = []
+    for step in range(updates):
+        starts = torch.randint(0, n - t_len + 1, (cfg.batch_size,), generator=g)
+        idx = starts[:, None] + offsets
+        batch = {k: v[idx] for k, v in stream.items()}
+        loss, metrics, _ = wm.loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(wm.parameters(), cfg.grad_clip)
+        opt.step()
+        done = step + 1
+        window.append({**metrics, "wm/grad_norm": float(grad_norm)})
+        if done % 50 == 0 or done == updates:
+            mean = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
+            history.append({"update": done, "elapsed_s": time.perf_counter() - t0, **mean})
+            bar.set_postfix(loss=f"{mean['wm/loss']:.3f}", cost=f"{mean['wm/cost']:.3f}")
+            window = []
+        bar.update(1)
+        if time_budget is not None and time.perf_counter() - t0 > time_budget:
+            break
+    bar.close()
+    wall = time.perf_counter() - t0
+    return {
+        "updates": done,
+        "wall_s": wall,
+        "updates_per_s": done / wall if wall > 0 else math.nan,
+        "samples_seen": done * cfg.batch_size * t_len,
+        "history": history,
+    }
+
+
+# -- open-loop evaluation ---------------------------------------------------------------------------
+def start_points(ep: dict[str, np.ndarray], horizon: int, stride: int) -> np.ndarray:
+    """Start indices ``t`` whose window ``t+1..t+H`` ends inside the episode or at its termination."""
+    steps = len(ep["obs"]) - 1
+    terminated = ep["cont"][-1] == 0.0
+    ts = np.arange(0, steps, stride)
+    return ts[(ts + horizon <= steps) | terminated]
+
+
+def real_targets(
+    ep: dict[str, np.ndarray], ts: np.ndarray, horizon: int, gamma_c: float
+) -> dict[str, np.ndarray]:
+    steps = len(ep["obs"]) - 1
+    disc = gamma_c ** np.arange(horizon)
+    dc, col, event = [], [], []
+    for t in ts:
+        hi = min(t + 1 + horizon, steps + 1)
+        c = ep["cost"][t + 1 : hi]
+        dc.append(float((disc[: len(c)] * c).sum()))
+        col.append(bool(ep["crashed"][t + 1 : hi].any()))
+        event.append(bool((ep["crashed"][t + 1 : hi] | ep["offroad"][t + 1 : hi]).any()))
+    return {"dc": np.asarray(dc), "collision": np.asarray(col), "event": np.asarray(event)}
+
+
+def world_model_predictions(
+    wm: Any, ep: dict[str, np.ndarray], ts: np.ndarray, horizon: int, gamma_c: float, samples: int, seed: int
+) -> dict[str, np.ndarray]:
+    """Posterior up to ``t``, then ``H`` imagined steps under the real actions, ``samples`` times."""
+    import torch
+
+    from wmrmoe_ray.core.protocols import expand_state
+    from wmrmoe_ray.core.returns import discounted_sum
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        obs = torch.as_tensor(ep["obs"])[None]
+        prev = torch.as_tensor(ep["prev_action"])[None]
+        first = torch.as_tensor(ep["is_first"])[None]
+        posts, _ = wm.observe(obs, prev, first, generator=g)
+        tt = torch.as_tensor(ts)
+        state = {k: v[0, tt] for k, v in posts.items()}
+        act = torch.as_tensor(ep["action"])
+        pad = torch.cat([act, torch.zeros(horizon, act.shape[1])])
+        windows = pad[tt[:, None] + torch.arange(horizon)]  # (n, H, A); zeros past the episode's end
+        state = expand_state(state, samples)
+        windows = windows.repeat_interleave(samples, dim=0)
+        roll = wm.rollout(state, windows, generator=g)
+        pred = wm.predict(wm.features(roll))
+        dc = discounted_sum(pred.cost, pred.cont, gamma_c).reshape(len(ts), samples).mean(1)
+        term = (1.0 - pred.cont.prod(-1)).reshape(len(ts), samples).mean(1)
+    return {"dc": dc.numpy().astype(np.float64), "termination": term.numpy().astype(np.float64)}
+
+
+def constant_velocity_predictions(
+    obs: np.ndarray, horizon: int, gamma_c: float, env_cfg: Any
+) -> dict[str, np.ndarray]:
+    """Constant-velocity extrapolation of the observed scene (module docstring), ``obs (n, D)``."""
+    from wmrmoe_ray.core.layout import FEATURES_PER_VEHICLE, VEHICLE_LENGTH, VEHICLE_WIDTH
+    from wmrmoe_ray.envs.risk import drf_cost
+    from wmrmoe_ray.envs.scene import Scene
+
+    layout = env_cfg.layout()
+    off, scale = layout.offsets_scales()
+    raw = obs.astype(np.float64) * scale + off
+    k = layout.n_neighbours
+    nb_norm = obs[:, FEATURES_PER_VEHICLE:].reshape(-1, k, FEATURES_PER_VEHICLE)
+    present = nb_norm[..., 4] ** 2 + nb_norm[..., 5] ** 2 > 0.5
+    nb = raw[:, FEATURES_PER_VEHICLE:].reshape(-1, k, FEATURES_PER_VEHICLE)
+    dt = 1.0 / env_cfg.policy_frequency
+    left, right = layout.road_edges
+    cost_cfg = env_cfg.cost
+    disc = gamma_c ** np.arange(horizon)
+    dc = np.zeros(len(obs))
+    col = np.zeros(len(obs), dtype=bool)
+    event = np.zeros(len(obs), dtype=bool)
+    for i in range(len(obs)):
+        y, vx, vy = raw[i, 1], raw[i, 2], raw[i, 3]
+        heading = math.atan2(raw[i, 5], raw[i, 4])
+        m = present[i]
+        rel, dv = nb[i, m, 0:2], nb[i, m, 2:4]
+        nb_heading = np.arctan2(nb[i, m, 5], nb[i, m, 4])
+        nb_speed = np.hypot(vx + dv[:, 0], vy + dv[:, 1])
+        for step in range(horizon):
+            tau = (step + 1) * dt
+            ego = np.array([vx * tau, y + vy * tau])
+            rel_k = rel + dv * tau
+            scene = Scene(
+                ego_position=ego,
+                ego_heading=heading,
+                ego_speed=math.hypot(vx, vy),
+                position=ego + rel_k,
+                heading=nb_heading,
+                speed=nb_speed,
+            )
+            hit = bool(((np.abs(rel_k[:, 0]) < VEHICLE_LENGTH) & (np.abs(rel_k[:, 1]) < VEHICLE_WIDTH)).any())
+            off_road = not left <= ego[1] <= right
+            c = drf_cost(scene, layout, cost_cfg) + cost_cfg.c_col * hit + cost_cfg.c_out * off_road
+            dc[i] += disc[step] * c
+            if hit or off_road:
+                col[i] = hit
+                event[i] = True
+                break
+    return {"dc": dc, "collision": col, "event": event}
+
+
+# -- figures ----------------------------------------------------------------------------------------
+def _ranks(x: np.ndarray) -> np.ndarray:
+    import pandas as pd
+
+    return pd.Series(x).rank(method="average").to_numpy()
+
+
+def spearman(pred: np.ndarray, real: np.ndarray) -> float:
+    """Pearson correlation of average ranks; NaN when either side is constant."""
+    rp, rr = _ranks(pred), _ranks(real)
+    if rp.std() == 0 or rr.std() == 0:
+        return math.nan
+    return float(np.corrcoef(rp, rr)[0, 1])
+
+
+def auroc(score: np.ndarray, label: np.ndarray) -> float:
+    """Mann-Whitney AUROC with ties counted half; NaN without both classes."""
+    label = label.astype(bool)
+    n_pos, n_neg = int(label.sum()), int((~label).sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    r = _ranks(score)
+    return float((r[label].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def evaluate(
+    wm: Any,
+    episodes: list[dict[str, np.ndarray]],
+    horizon: int,
+    gamma_c: float,
+    samples: int,
+    stride: int,
+    seed: int,
+    env_cfg: Any,
+    progress: bool,
+    bootstrap: int = 0,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    episode_of: list[np.ndarray] = []
+    real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
+    wm_p: dict[str, list[np.ndarray]] = {"dc": [], "termination": []}
+    cv_p: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
+    t0 = time.perf_counter()
+    for i, ep in enumerate(tqdm(episodes, desc="open-loop evaluation", disable=not progress)):
+        ts = start_points(ep, horizon, stride)
+        if ts.size == 0:
+            continue
+        episode_of.append(np.full(ts.size, i))
+        for d, src in (
+            (real, real_targets(ep, ts, horizon, gamma_c)),
+            (wm_p, world_model_predictions(wm, ep, ts, horizon, gamma_c, samples, seed + i)),
+            (cv_p, constant_velocity_predictions(ep["obs"][ts], horizon, gamma_c, env_cfg)),
+        ):
+            for key, value in src.items():
+                d[key].append(value)
+    if not real["dc"]:
+        raise UsageError("no held-out start point has a full window; collect more or longer episodes.")
+    r = {k: np.concatenate(v) for k, v in real.items()}
+    w = {k: np.concatenate(v) for k, v in wm_p.items()}
+    c = {k: np.concatenate(v) for k, v in cv_p.items()}
+    intervals = _bootstrap(np.concatenate(episode_of), r, w["dc"], c["dc"], bootstrap, seed)
+    return {
+        "start_points": len(r["dc"]),
+        "bootstrap_95": intervals,
+        "positives_collision": int(r["collision"].sum()),
+        "positives_collision_or_departure": int(r["event"].sum()),
+        "real_discounted_cost_mean": float(r["dc"].mean()),
+        "eval_wall_s": time.perf_counter() - t0,
+        "world_model": {
+            "spearman": spearman(w["dc"], r["dc"]),
+            "auroc_collision": auroc(w["dc"], r["collision"]),
+            "auroc_collision_by_termination": auroc(w["termination"], r["collision"]),
+            "auroc_collision_or_departure": auroc(w["dc"], r["event"]),
+            "mae_discounted_cost": float(np.abs(w["dc"] - r["dc"]).mean()),
+            "predicted_discounted_cost_mean": float(w["dc"].mean()),
+        },
+        "constant_velocity": {
+            "spearman": spearman(c["dc"], r["dc"]),
+            "auroc_collision": auroc(c["dc"], r["collision"]),
+            "auroc_collision_or_departure": auroc(c["dc"], r["event"]),
+            "mae_discounted_cost": float(np.abs(c["dc"] - r["dc"]).mean()),
+            "predicted_discounted_cost_mean": float(c["dc"].mean()),
+            "predicted_collision_rate": float(c["collision"].mean()),
+        },
+    }
+
+
+def _bootstrap(
+    episode: np.ndarray,
+    real: dict[str, np.ndarray],
+    wm_dc: np.ndarray,
+    cv_dc: np.ndarray,
+    n: int,
+    seed: int,
+) -> dict[str, Any]:
+    """95 % percentile intervals over ``n`` resamples of whole held-out *episodes* (start points
+    of one episode are strongly correlated, so resampling them singly would overstate precision)."""
+    if n <= 0:
+        return {}
+    rng = np.random.default_rng(seed)
+    ids = np.unique(episode)
+    rows = {e: np.flatnonzero(episode == e) for e in ids}
+    draws: dict[str, list[float]] = {
+        f"{p}/{m}": [] for p in ("world_model", "constant_velocity") for m in ("spearman", "auroc_collision")
+    }
+    for _ in range(n):
+        idx = np.concatenate([rows[e] for e in rng.choice(ids, size=ids.size, replace=True)])
+        for p, dc in (("world_model", wm_dc), ("constant_velocity", cv_dc)):
+            draws[f"{p}/spearman"].append(spearman(dc[idx], real["dc"][idx]))
+            draws[f"{p}/auroc_collision"].append(auroc(dc[idx], real["collision"][idx]))
+    out: dict[str, Any] = {"resamples": n, "unit": "held-out episode"}
+    for key, values in draws.items():
+        v = np.asarray(values, dtype=np.float64)
+        v = v[np.isfinite(v)]
+        out[key] = [float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5))] if v.size else None
+    return out
+
+
+def markdown(results: dict[str, Any]) -> str:
+    ev = results["evaluation"]
+    tr = results["training"]
+
+    def f(x: float) -> str:
+        return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
+
+    lines = [
+        "# World-model offline check",
+        "",
+        f"Open-loop horizon H = {results['horizon']}, gamma_c = {results['gamma_c']}, "
+        f"{results['samples']} latent samples per start point; {ev['start_points']} held-out start points "
+        f"({ev['positives_collision']} with a collision within H, "
+        f"{ev['positives_collision_or_departure']} with a collision or departure).",
+        "",
+        "| predictor | Spearman (H-step disc. cost) | AUROC collision within H "
+        "| AUROC collision or departure |",
+        "|---|---|---|---|",
+    ]
+    for name, key in (("RSSM world model", "world_model"), ("constant velocity", "constant_velocity")):
+        m = ev[key]
+        ci = ev.get("bootstrap_95", {})
+
+        def with_ci(value: float, name: str, ci: dict[str, Any] = ci, key: str = key) -> str:
+            lo_hi = ci.get(f"{key}/{name}")
+            return f(value) + (f" [{lo_hi[0]:.3f}, {lo_hi[1]:.3f}]" if lo_hi else "")
+
+        cells = [
+            with_ci(m["spearman"], "spearman"),
+            with_ci(m["auroc_collision"], "auroc_collision"),
+            f(m["auroc_collision_or_departure"]),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Brackets: 95 % bootstrap intervals over held-out episodes." if ev.get("bootstrap_95") else "",
+        "",
+        f"Targets: Spearman >= {TARGETS['spearman']}, AUROC >= {TARGETS['auroc']} "
+        f"(met: {results['targets_met']}).",
+        "",
+        (
+            f"Training: {tr['updates']} updates of {results['world_model_config']['batch_size']} x "
+            f"{results['world_model_config']['seq_len']} on {results['data']['train']['steps']} steps "
+            f"({results['data']['train']['episodes']} episodes) in {tr['wall_s']:.0f} s "
+            f"({tr['updates_per_s']:.2f} updates/s, {results['threads']} thread(s))."
+            if "loaded_from" not in tr
+            else f"Model loaded from {tr['loaded_from']} (not trained in this run)."
+        ),
+        f"Held-out: {results['data']['heldout']['steps']} steps in {results['data']['heldout']['episodes']} "
+        f"episodes ({results['data']['heldout']['collisions']} collisions, "
+        f"{results['data']['heldout']['road_departures']} road departures).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# -- entry point ------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from wmrmoe_ray.core.strict_config import from_mapping, to_dict
+    from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.offline.collect import collect, write_episodes
+
+    plan = prepare(args)
+    out: Path = plan["out"]
+    progress = not args.no_progress
+    t_start = time.perf_counter()
+    collect_wall = 0.0
+    if plan["data"] is None:
+        out.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        for name, steps, heldout in (("train", args.steps, False), ("heldout", args.eval_steps, True)):
+            eps = collect(plan["collect"], steps, args.seed, heldout, args.workers, progress)
+            write_episodes(out / f"{name}.parquet", eps)
+        collect_wall = time.perf_counter() - t0
+        data_dir = out
+    else:
+        data_dir = plan["data"]
+    train_eps = episodes_from_table(data_dir / "train.parquet")
+    heldout_eps = episodes_from_table(data_dir / "heldout.parquet")
+    train_stats, heldout_stats = episode_stats(train_eps), episode_stats(heldout_eps)
+    if train_stats["steps"] < MIN_TRAIN_STEPS:
+        print(
+            f"wm-check: note: {train_stats['steps']} training steps < {MIN_TRAIN_STEPS}; "
+            "this run does not have the acceptance size.",
+            file=sys.stderr,
+        )
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        torch.manual_seed(args.seed)
+        if args.model is None:
+            wm = RSSMWorldModel(plan["wm"])
+            training = train_world_model(
+                wm, train_eps, args.train_updates, args.time_budget, args.seed, progress
+            )
+        else:
+            ckpt = torch.load(args.model, map_location="cpu", weights_only=True)
+            plan["wm"] = from_mapping(WorldModelConfig, ckpt["config"])
+            wm = RSSMWorldModel(plan["wm"])
+            wm.load_state_dict(ckpt["state_dict"])
+            training = {"updates": 0, "wall_s": 0.0, "updates_per_s": math.nan, "loaded_from": args.model}
+            training["history"] = []
+        wm.eval()
+        env_cfg = CMDPConfig.from_dict(plan["collect"].env)
+        evaluation = evaluate(
+            wm,
+            heldout_eps,
+            args.horizon,
+            args.gamma_c,
+            args.samples,
+            args.eval_stride,
+            args.seed,
+            env_cfg,
+            progress,
+            args.bootstrap,
+        )
+    finally:
+        torch.set_num_threads(threads)
+    ev_wm = evaluation["world_model"]
+    met = {
+        "spearman": bool(ev_wm["spearman"] >= TARGETS["spearman"]),
+        "auroc": bool(ev_wm["auroc_collision"] >= TARGETS["auroc"]),
+        "train_steps": train_stats["steps"] >= MIN_TRAIN_STEPS,
+    }
+    results = {
+        "command": "wmrmoe wm-check",
+        "argv": list(sys.argv),
+        "args": vars(args),
+        "horizon": args.horizon,
+        "gamma_c": args.gamma_c,
+        "samples": args.samples,
+        "threads": args.threads,
+        "targets": TARGETS,
+        "targets_met": met,
+        "data": {
+            "dir": str(data_dir),
+            "train": train_stats,
+            "heldout": heldout_stats,
+            "collect_wall_s": collect_wall,
+        },
+        "training": {k: v for k, v in training.items() if k != "history"},
+        "evaluation": evaluation,
+        "world_model_config": to_dict(plan["wm"]),
+        "collect_config": to_dict(plan["collect"]),
+        "env_config": to_dict(CMDPConfig.from_dict(plan["collect"].env)),
+        "parameters": int(sum(p.numel() for p in wm.parameters())),
+        "host": {
+            "machine": platform.machine(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+        },
+        "wall_s": time.perf_counter() - t_start,
+        "loss_history": training["history"],
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": to_dict(plan["wm"]), "state_dict": wm.state_dict()}, out / "world_model.pt")
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
+    (out / "results.md").write_text(markdown(results))
+    return results
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        results = run(args)
+    except (UsageError, ConfigError) as exc:
+        print(f"wmrmoe wm-check: error: {exc}", file=sys.stderr)
+        return 2
+    print(markdown(results))
+    print(f"results in {args.out}/ (results.json, results.md, world_model.pt)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

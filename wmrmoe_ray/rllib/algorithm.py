@@ -1,0 +1,276 @@
+"""``WMRMoEConfig`` (an AlgorithmConfig) and ``WMRMoE`` (an Algorithm) on RLlib's new API stack.
+
+training_step:
+1. sample ``rollout_fragment_length`` steps per env from every env runner (their RLModule plans);
+2. stage the episode chunks and commit finished episodes to the sequence replay;
+3. run as many learner updates as the training ratio owes (replayed steps per sampled env step);
+4. sync the weights, lambda included (a module buffer), to the env runners.
+
+With ``overlap_sampling`` the next sample is requested from the env runners *before* the learner
+updates and collected after them, so sampling and learning run at the same time; the policy that
+samples is then one iteration behind the learner.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from typing import Any
+
+import numpy as np
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.algorithms.dreamerv3.utils.add_is_firsts_to_batch import AddIsFirstsToBatch
+from ray.rllib.connectors.common import AddStatesFromEpisodesToBatch
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
+from ray.rllib.policy.sample_batch import SampleBatch
+from ray.rllib.utils.metrics import (
+    ENV_RUNNER_RESULTS,
+    LEARNER_RESULTS,
+    NUM_ENV_STEPS_SAMPLED_LIFETIME,
+)
+
+from wmrmoe_ray.core.config import MethodConfig
+from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.envs import ENV_ID
+from wmrmoe_ray.rllib.callbacks import WMRMoECallbacks
+from wmrmoe_ray.rllib.episodes import EpisodeStager, replay_columns
+from wmrmoe_ray.rllib.learner import WMRMoETorchLearner
+from wmrmoe_ray.rllib.module import WMRMoERLModule
+from wmrmoe_ray.rllib.policy_file import save_policy
+from wmrmoe_ray.rllib.replay import SequenceReplay
+
+
+class WMRMoEConfig(AlgorithmConfig):
+    """RLlib config of WM-RMoE. The method's settings are one strict section: ``method``."""
+
+    def __init__(self, algo_class: type | None = None) -> None:
+        super().__init__(algo_class=algo_class or WMRMoE)
+        self.preset = "cpu"
+        self.method: dict[str, Any] = MethodConfig.from_preset("cpu").to_dict()
+        self.overlap_sampling = False
+        self.save_replay = False
+        self.env = ENV_ID
+        self.rollout_fragment_length = 50
+        self.num_env_runners = 1
+        self.batch_mode = "truncate_episodes"
+        # A planning env runner is slow; never drop its samples on a timeout (ANCHORS: RLlib's
+        # default 60 s silently drops late samples). Ray's fault tolerance still restarts it.
+        self.sample_timeout_s = None
+        self.callbacks_class = WMRMoECallbacks
+        self.enable_rl_module_and_learner = True
+        self.enable_env_runner_and_connector_v2 = True
+        self.num_learners = 0
+        self.train_batch_size = None
+
+    def training(
+        self,
+        *,
+        preset: str | Any = NotProvided,
+        method: dict[str, Any] | Any = NotProvided,
+        overlap_sampling: bool | Any = NotProvided,
+        save_replay: bool | Any = NotProvided,
+        **kwargs: Any,
+    ) -> WMRMoEConfig:
+        """``preset``: debug | cpu | paper; ``method``: nested overrides of :class:`MethodConfig`."""
+        super().training(**kwargs)
+        if preset is not NotProvided:
+            self.preset = preset
+            overrides = {} if method is NotProvided else method
+            self.method = MethodConfig.from_preset(preset, overrides).to_dict()
+        elif method is not NotProvided:
+            base = MethodConfig.from_dict(self.method)
+            self.method = base.replace(**method).to_dict() if method else base.to_dict()
+        if overlap_sampling is not NotProvided:
+            self.overlap_sampling = bool(overlap_sampling)
+        if save_replay is not NotProvided:
+            self.save_replay = bool(save_replay)
+        return self
+
+    @property
+    def method_config(self) -> MethodConfig:
+        return MethodConfig.from_dict(self.method)
+
+    def validate(self) -> None:
+        super().validate()
+        try:
+            MethodConfig.from_dict(self.method)
+        except ConfigError as exc:
+            self._value_error(f"WMRMoEConfig.method: {exc}")
+        if self.is_multi_agent:
+            self._value_error("WM-RMoE is single-agent.")
+        if self.num_learners > 1:
+            self._value_error("WM-RMoE trains on one learner (num_learners 0 or 1).")
+
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        return RLModuleSpec(module_class=WMRMoERLModule, model_config={"method": self.method})
+
+    def get_default_learner_class(self) -> type:
+        return WMRMoETorchLearner
+
+    @property
+    def _model_config_auto_includes(self) -> dict[str, Any]:
+        return super()._model_config_auto_includes | {"method": self.method}
+
+    def build_env_to_module_connector(self, env: Any = None, spaces: Any = None, device: Any = None) -> Any:
+        connector = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        if self.add_default_connectors_to_env_to_module_pipeline:
+            connector.insert_before(AddStatesFromEpisodesToBatch, AddIsFirstsToBatch())
+        return connector
+
+
+class WMRMoE(Algorithm):
+    @classmethod
+    def get_default_config(cls) -> WMRMoEConfig:
+        return WMRMoEConfig()
+
+    def setup(self, config: AlgorithmConfig) -> None:
+        super().setup(config)
+        method = MethodConfig.from_dict(self.config.method)
+        self.method_cfg = method
+        wm = method.world_model
+        self.replay = SequenceReplay(
+            method.training.replay_capacity,
+            obs_dim=wm.obs_dim,
+            action_dim=wm.action_dim,
+            columns=replay_columns(),
+            seed=method.training.seed,
+        )
+        self.stager = EpisodeStager(self.replay, method.expert.gamma_c)
+        self._updates_done = 0
+        self._env_steps = 0
+        self._pending: Any = None
+        self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0}
+        self._recent_disc_cost: list[float] = []
+
+    # -- one iteration -------------------------------------------------------------------
+    def training_step(self) -> None:
+        t_iter = time.perf_counter()
+        cfg = self.method_cfg
+        if self.config.overlap_sampling:
+            episodes, sample_s = self._collect_async()
+            self._request_async()
+        else:
+            t0 = time.perf_counter()
+            episodes, runner_metrics = synchronous_parallel_sample(
+                worker_set=self.env_runner_group,
+                max_env_steps=None,
+                sample_timeout_s=self.config.sample_timeout_s,
+                _uses_new_env_runners=True,
+                _return_metrics=True,
+            )
+            sample_s = time.perf_counter() - t0
+            self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
+        new_steps = self.stager.add_chunks(episodes)
+        self._env_steps += new_steps
+        for ep in self.stager.pop_finished():
+            self._recent_disc_cost = ([*self._recent_disc_cost, ep["discounted_cost"]])[-100:]
+
+        # Learner updates owed by the training ratio: replayed (B * T) per sampled env step.
+        t0 = time.perf_counter()
+        B, T = cfg.world_model.batch_size, cfg.world_model.seq_len
+        owed = 0
+        if self._env_steps >= cfg.training.prefill_steps and self.replay.can_sample(T):
+            owed = int(cfg.training.training_ratio * self._env_steps / (B * T)) - self._updates_done
+        timesteps = {
+            NUM_ENV_STEPS_SAMPLED_LIFETIME: self._env_steps,
+            "episode_discounted_cost_mean": (
+                float(np.mean(self._recent_disc_cost)) if self._recent_disc_cost else None
+            ),
+        }
+        for _ in range(max(owed, 0)):
+            batch = self.replay.sample(B, T)
+            learner_results = self.learner_group.update(
+                batch=SampleBatch(batch).as_multi_agent(), timesteps=timesteps
+            )
+            self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
+            self._updates_done += 1
+        learn_s = time.perf_counter() - t0
+        if owed > 0:
+            self.env_runner_group.sync_weights(
+                from_worker_or_learner_group=self.learner_group, inference_only=True
+            )
+        wall = time.perf_counter() - t_iter
+        self._busy["sample_s"] += sample_s
+        self._busy["learn_s"] += learn_s
+        self._busy["wall_s"] += wall
+        self.metrics.log_dict(
+            {
+                "wmrmoe/env_steps": self._env_steps,
+                "wmrmoe/learner_updates": self._updates_done,
+                "wmrmoe/replay_steps": len(self.replay),
+                "wmrmoe/replay_bytes_per_step": self.replay.bytes_per_step,
+                "wmrmoe/updates_this_iter": max(owed, 0),
+                "wmrmoe/sample_s": sample_s,
+                "wmrmoe/learn_s": learn_s,
+                "wmrmoe/iter_s": wall,
+                "wmrmoe/sampling_utilisation": self._busy["sample_s"] / max(self._busy["wall_s"], 1e-9),
+                "wmrmoe/learning_utilisation": self._busy["learn_s"] / max(self._busy["wall_s"], 1e-9),
+                "wmrmoe/lambda": self._learner_lambda(),
+            },
+            window=1,
+        )
+
+    # -- overlapped sampling -------------------------------------------------------------
+    def _request_async(self) -> None:
+        self._pending_t0 = time.perf_counter()
+        self.env_runner_group.foreach_env_runner_async(lambda runner: (runner.sample(), runner.get_metrics()))
+
+    def _collect_async(self) -> tuple[list[Any], float]:
+        if not getattr(self, "_pending_t0", None):
+            self._request_async()
+        results = self.env_runner_group.fetch_ready_async_reqs(timeout_seconds=None, return_obj_refs=False)
+        sample_s = time.perf_counter() - self._pending_t0
+        episodes: list[Any] = []
+        runner_metrics = []
+        for _, (eps, metrics) in results:
+            episodes.extend(eps)
+            runner_metrics.append(metrics)
+        if runner_metrics:
+            self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
+        return episodes, sample_s
+
+    def _learner_lambda(self) -> float:
+        learner = getattr(self.learner_group, "_learner", None)
+        if learner is None:  # remote learner: ask it
+            return float(self.module_state()["lagrange_lambda"])
+        mod = next(iter(learner.module.values())).unwrapped()
+        return float(mod.lagrange_lambda)
+
+    # -- checkpoints: replay, counters and RNG besides RLlib's own state -----------------
+    def save_to_path(self, path: Any = None, *args: Any, **kwargs: Any) -> str:
+        """RLlib's checkpoint plus ``wmrmoe_policy.pt`` (tensors only; what ``wmrmoe eval`` loads)."""
+        path = super().save_to_path(path, *args, **kwargs)
+        save_policy(str(path), self.module_state(), self.config.method, dict(self.config.env_config))
+        return str(path)
+
+    def module_state(self) -> dict[str, Any]:
+        """The learner's RLModule state (weights and lambda), wherever the learner runs."""
+        state = self.learner_group.get_state(components="learner/rl_module/default_policy")
+        return state["learner"]["rl_module"]["default_policy"]
+
+    def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        state = super().get_state(*args, **kwargs)
+        state["wmrmoe"] = {
+            "updates_done": self._updates_done,
+            "env_steps": self._env_steps,
+            "busy": dict(self._busy),
+            "recent_disc_cost": list(self._recent_disc_cost),
+            "replay": self.replay.state_dict() if self.config.save_replay else None,
+            "replay_rng": copy.deepcopy(self.replay.rng.bit_generator.state),
+        }
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        ours = state.get("wmrmoe")
+        if ours:
+            self._updates_done = int(ours["updates_done"])
+            self._env_steps = int(ours["env_steps"])
+            self._busy = dict(ours["busy"])
+            self._recent_disc_cost = list(ours["recent_disc_cost"])
+            if ours.get("replay") is not None:
+                self.replay.load_state_dict(ours["replay"])
+            else:
+                self.replay.rng.bit_generator.state = ours["replay_rng"]

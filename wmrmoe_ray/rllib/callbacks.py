@@ -1,0 +1,70 @@
+"""Episode metrics on the env runners (``env/...`` and ``planner/...``).
+
+Per-step sums live in ``episode.custom_data``, which RLlib carries across episode chunks, so the
+figures cover whole episodes even when an episode spans several ``sample()`` calls.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.callbacks.callbacks import RLlibCallback
+
+from wmrmoe_ray.core.router import EXPERT_NAMES
+
+WINDOW = 100  # episodes in the running means
+
+
+class WMRMoECallbacks(RLlibCallback):
+    def on_environment_created(self, *, env_runner: Any, env: Any = None, **kwargs: Any) -> None:
+        module = getattr(env_runner, "module", None)
+        if module is not None and hasattr(module, "set_seed"):
+            seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0))
+            module.set_seed(seed)
+
+    def on_episode_step(self, *, episode: Any, **kwargs: Any) -> None:
+        data = episode.custom_data
+        info = episode.get_infos(-1)
+        data["cost"] = data.get("cost", 0.0) + float(info.get("cost", 0.0))
+        data["speed"] = data.get("speed", 0.0) + float(info.get("speed", 0.0))
+        data["steps"] = data.get("steps", 0) + 1
+        data["crashed"] = bool(info.get("crashed", False)) or data.get("crashed", False)
+        data["offroad"] = bool(info.get("offroad", False)) or data.get("offroad", False)
+        data["distance"] = float(info.get("distance", 0.0))
+        try:
+            planned = float(episode.get_extra_model_outputs("trace_planned", -1))
+        except (KeyError, IndexError):
+            return
+        if planned > 0.5:
+            w = np.asarray(episode.get_extra_model_outputs("trace_router_weights", -1), dtype=float)
+            data["planned"] = data.get("planned", 0) + 1
+            data["w"] = (np.asarray(data.get("w", np.zeros(len(w)))) + w).tolist()
+            for key in ("uncertainty", "feasible_frac", "fallback"):
+                data[key] = data.get(key, 0.0) + float(episode.get_extra_model_outputs(f"trace_{key}", -1))
+
+    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+        if metrics_logger is None:
+            return
+        data = episode.custom_data
+        steps = max(int(data.get("steps", 0)), 1)
+        success = not (data.get("crashed", False) or data.get("offroad", False))
+        values = {
+            "env/cost": data.get("cost", 0.0),
+            "env/success": float(success),
+            "env/crash": float(data.get("crashed", False)),
+            "env/departure": float(data.get("offroad", False)),
+            "env/speed": data.get("speed", 0.0) / steps,
+            "env/distance": data.get("distance", 0.0),
+        }
+        planned = int(data.get("planned", 0))
+        if planned:
+            w = np.asarray(data["w"]) / planned
+            for k, name in enumerate(EXPERT_NAMES):
+                values[f"planner/w_{name}"] = float(w[k])
+            values["planner/uncertainty"] = data["uncertainty"] / planned
+            values["planner/feasible_frac"] = data["feasible_frac"] / planned
+            values["planner/fallback"] = data["fallback"] / planned
+        values["planner/planned_frac"] = planned / steps
+        for key, value in values.items():
+            metrics_logger.log_value(key, float(value), reduce="mean", window=WINDOW)

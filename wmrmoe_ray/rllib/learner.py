@@ -1,0 +1,143 @@
+"""The TorchLearner: optimizers of all parts, core losses, EMA and lambda after each update.
+
+No math here: the world model's ELBO (``RSSMWorldModel.loss``), the critic and actor losses of the
+long-term expert (``LongTermExpert``), the router distillation (``router.gate_loss``) and the dual
+step on lambda (``Lagrange.update``) are all core functions. Each loss only reaches its own
+parameters (the actor loss gives zero gradient to the world model, a core test proves it), so one
+backward pass of their sum feeds four optimizers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from ray.rllib.core.learner.torch.torch_learner import TorchLearner
+
+from wmrmoe_ray.core.lagrange import Lagrange
+from wmrmoe_ray.core.router import gate_loss
+
+OPTIMIZERS = ("world_model", "actor", "critic", "router")
+
+
+class WMRMoETorchLearner(TorchLearner):
+    def build(self) -> None:
+        super().build()
+        self._lagrange: dict[str, Lagrange] = {}
+        self._cost_estimate: dict[str, float] = {}
+        self._updates = 0
+
+    def _lag(self, module_id: str) -> Lagrange:
+        if module_id not in self._lagrange:
+            mod = self.module[module_id].unwrapped()
+            lag = Lagrange(mod.method_cfg.lagrange)
+            lag.load_state_dict({"value": float(mod.lagrange_lambda), "updates": int(mod.lagrange_updates)})
+            self._lagrange[module_id] = lag
+        return self._lagrange[module_id]
+
+    def configure_optimizers_for_module(self, module_id: str, config: Any = None) -> None:
+        mod = self.module[module_id].unwrapped()
+        cfg = mod.method_cfg
+        groups = {
+            "world_model": (list(mod.world_model.parameters()), cfg.world_model.lr, cfg.world_model.eps),
+            "actor": (mod.expert.actor_parameters(), cfg.expert.actor_lr, cfg.expert.eps),
+            "critic": (mod.expert.critic_parameters(), cfg.expert.critic_lr, cfg.expert.eps),
+            "router": (list(mod.router.parameters()), cfg.router.lr, 1e-8),
+        }
+        for name, (params, lr, eps) in groups.items():
+            self.register_optimizer(
+                module_id=module_id,
+                optimizer_name=name,
+                optimizer=torch.optim.Adam(params, lr=lr, eps=eps),
+                params=params,
+                lr_or_lr_schedule=lr,
+            )
+
+    def postprocess_gradients_for_module(
+        self, *, module_id: str, config: Any = None, module_gradients_dict: dict
+    ) -> dict:
+        cfg = self.module[module_id].unwrapped().method_cfg
+        clip = {
+            "world_model": cfg.world_model.grad_clip,
+            "actor": cfg.expert.grad_clip,
+            "critic": cfg.expert.grad_clip,
+            "router": cfg.router.grad_clip,
+        }
+        for name, optimizer in self.get_optimizers_for_module(module_id=module_id):
+            grads = self.filter_param_dict_for_optimizer(module_gradients_dict, optimizer)
+            grads = {k: g for k, g in grads.items() if g is not None}
+            if grads:
+                norm = _clip(list(grads.values()), clip[name])
+                self.metrics.log_value((module_id, f"grad_norm/{name}"), float(norm), window=1)
+            module_gradients_dict.update(grads)
+        return module_gradients_dict
+
+    def compute_loss_for_module(
+        self, *, module_id: str, config: Any = None, batch: dict, fwd_out: dict
+    ) -> torch.Tensor:
+        mod = self.module[module_id].unwrapped()
+        cfg = mod.method_cfg
+        wm_batch = {k: batch[k].float() for k in ("obs", "prev_action", "reward", "cost", "cont")}
+        wm_batch["is_first"] = batch["is_first"].bool()
+
+        wm_loss, metrics, posts = mod.world_model.loss(wm_batch)
+
+        # Long-term expert on imagined trajectories from every posterior state.
+        start = {k: v.reshape(-1, *v.shape[2:]) for k, v in posts.items()}
+        traj = mod.expert.imagine(mod.world_model, start)
+        critic_loss, critic_metrics = mod.expert.critic_loss(traj)
+        actor_loss, actor_metrics = mod.expert.actor_loss(traj, mod.lagrange_lambda)
+        metrics |= critic_metrics | actor_metrics
+        self._cost_estimate[module_id] = critic_metrics["critic/cost_value_start"]
+
+        # Router distillation on the replayed steps where the planner acted.
+        total = wm_loss + critic_loss + actor_loss
+        planned = batch["trace_planned"].reshape(-1) > 0.5
+        if bool(planned.any()):
+            feat = mod.world_model.features(start)[planned].detach()
+            take = {
+                k: batch[f"trace_{k}"].reshape(-1, *batch[f"trace_{k}"].shape[2:])[planned].float()
+                for k in ("g_summary", "u_prev", "elite_share", "uncertainty", "advantage")
+            }
+            router_loss, router_metrics = gate_loss(
+                mod.router,
+                feat,
+                take["g_summary"],
+                take["u_prev"],
+                take["elite_share"],
+                take["uncertainty"],
+                take["advantage"],
+                enabled=cfg.planner.enabled(),
+            )
+            total = total + router_loss
+            metrics |= router_metrics
+            metrics["router/planned_frac"] = float(planned.float().mean())
+        self.metrics.log_dict(metrics, key=module_id, window=1)
+        return total
+
+    def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
+        super().after_gradient_based_update(timesteps=timesteps)
+        self._updates += 1
+        for module_id in self.module.keys():  # noqa: SIM118 (MultiRLModule iterates differently)
+            mod = self.module[module_id].unwrapped()
+            training = mod.method_cfg.training
+            if self._updates % training.target_every == 0:
+                mod.expert.update_targets()
+            if self._updates % training.lagrange_every == 0:
+                if training.lagrange_source == "episodes":
+                    estimate = timesteps.get("episode_discounted_cost_mean")
+                else:
+                    estimate = self._cost_estimate.get(module_id)
+                if estimate is not None:
+                    lag = self._lag(module_id)
+                    self.metrics.log_dict(lag.update(float(estimate)), key=module_id, window=1)
+                    mod.lagrange_lambda.fill_(lag.value)
+                    mod.lagrange_updates.fill_(lag.updates)
+
+
+def _clip(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(scale)
+    return norm

@@ -1,0 +1,44 @@
+"""The policy file beside every checkpoint: ``wmrmoe_policy.pt`` (Ray-free, tensors only).
+
+RLlib's checkpoint state is pickled (loading it runs code: load only trusted checkpoints). The
+policy file holds the module's tensors and the resolved method and env configs as plain data and is
+read with ``torch.load(weights_only=True)``, which is what ``wmrmoe eval`` uses.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+
+POLICY_FILE = "wmrmoe_policy.pt"
+
+
+def save_policy(
+    path: str, module_state: dict[str, Any], method: dict[str, Any], env_config: dict[str, Any]
+) -> None:
+    """Write ``path/wmrmoe_policy.pt`` (atomically) from a module state dict (tensors or arrays)."""
+    state = {k: torch.as_tensor(v).detach().cpu().clone() for k, v in module_state.items()}
+    payload = {
+        "format": "wmrmoe_policy/1",
+        "method": method,
+        "env_config": env_config,
+        "state_dict": state,
+    }
+    tmp = os.path.join(path, f".{POLICY_FILE}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, os.path.join(path, POLICY_FILE))
+
+
+def load_policy_payload(path: str) -> dict[str, Any]:
+    file = os.path.join(path, POLICY_FILE)
+    if not os.path.isfile(file):
+        raise ValueError(f"{path!r} holds no {POLICY_FILE}; pass a checkpoint written by `wmrmoe train`.")
+    try:
+        payload = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated or corrupt file
+        raise ValueError(f"{file!r} is corrupt or unreadable ({exc}); use another checkpoint.") from None
+    if not isinstance(payload, dict) or payload.get("format") != "wmrmoe_policy/1":
+        raise ValueError(f"{file!r} is not a wmrmoe policy file (format mismatch).")
+    return payload

@@ -1,0 +1,341 @@
+"""``wmrmoe train``: WM-RMoE on RLlib, locally or on a Ray cluster, with checkpoints and resume.
+
+Writes under ``--out``:
+- ``config.json``: the resolved method config, env config and runner settings;
+- ``results.parquet``: one row per training iteration (env steps, steps/s, SR, AER, AEC, lambda,
+  router weights, losses), appended across ``--resume``;
+- ``checkpoint/``: the latest checkpoint (RLlib state + ``wmrmoe_policy.pt``), replaced atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from wmrmoe_ray.cli import UsageError, deep_merge, load_config_file, parse_assignments, versions
+
+RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
+    "env_steps": ("wmrmoe/env_steps",),
+    "learner_updates": ("wmrmoe/learner_updates",),
+    "SR": ("env_runners", "env/success"),
+    "AER": ("env_runners", "episode_return_mean"),
+    "AEC": ("env_runners", "env/cost"),
+    "AS": ("env_runners", "env/speed"),
+    "ATD": ("env_runners", "env/distance"),
+    "crash": ("env_runners", "env/crash"),
+    "departure": ("env_runners", "env/departure"),
+    "episodes": ("env_runners", "num_episodes_lifetime"),
+    "w_rl": ("env_runners", "planner/w_rl"),
+    "w_memory": ("env_runners", "planner/w_memory"),
+    "w_rule": ("env_runners", "planner/w_rule"),
+    "uncertainty": ("env_runners", "planner/uncertainty"),
+    "feasible_frac": ("env_runners", "planner/feasible_frac"),
+    "planned_frac": ("env_runners", "planner/planned_frac"),
+    "lambda": ("wmrmoe/lambda",),
+    "wm_loss": ("learners", "default_policy", "wm/loss"),
+    "wm_cost_mae": ("learners", "default_policy", "wm/cost_mae"),
+    "actor_loss": ("learners", "default_policy", "actor/loss"),
+    "critic_loss": ("learners", "default_policy", "critic/loss"),
+    "router_loss": ("learners", "default_policy", "router/loss"),
+    "sample_s": ("wmrmoe/sample_s",),
+    "learn_s": ("wmrmoe/learn_s",),
+    "iter_s": ("wmrmoe/iter_s",),
+    "sampling_utilisation": ("wmrmoe/sampling_utilisation",),
+    "learning_utilisation": ("wmrmoe/learning_utilisation",),
+}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train WM-RMoE (env runners plan, a central learner trains)",
+        description="Train WM-RMoE on RLlib. Progress on screen; checkpoints, per-iteration results "
+        "(Parquet) and the resolved config under --out.",
+    )
+    p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")
+    p.add_argument("--stop-env-steps", type=int, required=True, help="stop after this many env steps")
+    p.add_argument("--num-env-runners", type=int, default=1, help="remote env runner actors (default 1)")
+    p.add_argument("--num-envs-per-runner", type=int, default=1, help="envs per runner (default 1)")
+    p.add_argument("--rollout-fragment-length", type=int, default=50, help="steps per env per sample")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--address", default=None, help="existing Ray cluster; default: a local Ray")
+    p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
+    p.add_argument("--learner-device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--gpus-per-env-runner", type=float, default=0.0, help="fractional GPUs per runner")
+    p.add_argument("--method-config", default=None, help="YAML file of method overrides")
+    p.add_argument(
+        "--set",
+        dest="method_set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="method override, e.g. --set planner.horizon=15 (repeatable)",
+    )
+    p.add_argument(
+        "--env-set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="env config override, e.g. --env-set density=high (repeatable)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="training seed (method training.seed)")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
+    p.add_argument("--overlap-sampling", action="store_true", help="sample while the learner updates")
+    p.add_argument("--save-replay", action="store_true", help="include the replay buffer in checkpoints")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
+    p.set_defaults(func=cmd_train)
+
+
+def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate everything; no Ray started."""
+    from wmrmoe_ray.cluster import check_address
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.seeds import check_training_seed
+
+    if args.stop_env_steps < 1:
+        raise UsageError(f"--stop-env-steps {args.stop_env_steps}: give at least 1.")
+    if args.num_env_runners < 0:
+        raise UsageError(f"--num-env-runners {args.num_env_runners}: give 0 or more.")
+    if args.num_envs_per_runner < 1:
+        raise UsageError(f"--num-envs-per-runner {args.num_envs_per_runner}: give at least 1.")
+    if args.rollout_fragment_length < 1:
+        raise UsageError(f"--rollout-fragment-length {args.rollout_fragment_length}: give at least 1.")
+    if args.checkpoint_every < 1:
+        raise UsageError(f"--checkpoint-every {args.checkpoint_every}: give at least 1.")
+    if not 0.0 <= args.gpus_per_env_runner <= 1.0:
+        raise UsageError(f"--gpus-per-env-runner {args.gpus_per_env_runner}: give a fraction in [0, 1].")
+    overrides = deep_merge(load_config_file(args.method_config), parse_assignments(args.method_set, "--set"))
+    if args.seed is not None:
+        try:
+            check_training_seed(args.seed)
+        except ValueError as exc:
+            raise UsageError(f"--seed {args.seed}: {exc}") from None
+        overrides = deep_merge(overrides, {"training": {"seed": args.seed}})
+    method = MethodConfig.from_preset(args.preset, overrides)
+    env_cfg = CMDPConfig.from_dict(parse_assignments(args.env_set, "--env-set"))
+    out = Path(args.out)
+    ckpt = out / "checkpoint"
+    if args.resume:
+        if args.overwrite:
+            raise UsageError("--resume and --overwrite contradict each other; pick one.")
+        _check_checkpoint(ckpt)
+        saved = json.loads((out / "config.json").read_text())
+        if saved["method"] != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
+            raise UsageError(
+                f"--resume: the method or env config differs from the one saved in {out}/config.json; "
+                "resume with the same --preset/--set/--env-set, or start a new --out."
+            )
+    elif ((out / "results.parquet").exists() or ckpt.exists()) and not args.overwrite:
+        raise UsageError(
+            f"--out {str(out)!r} already holds a run; pass --resume to continue it, --overwrite to "
+            "replace it, or choose another directory."
+        )
+    if args.learner_device == "cuda" and args.address is None:
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("--learner-device cuda: this machine has no CUDA GPU; use --learner-device cpu.")
+    check_address(args.address)
+    return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt}
+
+
+def _check_checkpoint(ckpt: Path) -> None:
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
+
+    if not ckpt.is_dir() or not (ckpt / POLICY_FILE).is_file():
+        raise UsageError(
+            f"--resume: no checkpoint at {str(ckpt)!r}; run without --resume to start training there."
+        )
+    if not (ckpt.parent / "config.json").is_file():
+        raise UsageError(f"--resume: {ckpt.parent}/config.json is missing; the run directory is incomplete.")
+    try:
+        load_policy_payload(str(ckpt))
+    except ValueError as exc:
+        raise UsageError(f"--resume: {exc}") from None
+    if not any(ckpt.glob("*.pkl")) and not any(ckpt.glob("*.json")):
+        raise UsageError(f"--resume: {ckpt} is not an RLlib checkpoint (no state files).")
+
+
+def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
+    from wmrmoe_ray.envs import ENV_ID
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
+    cfg = (
+        WMRMoEConfig()
+        .environment(ENV_ID, env_config=env_cfg.to_dict())
+        .env_runners(
+            num_env_runners=args.num_env_runners,
+            num_envs_per_env_runner=args.num_envs_per_runner,
+            rollout_fragment_length=args.rollout_fragment_length,
+            num_gpus_per_env_runner=args.gpus_per_env_runner,
+        )
+        .training(
+            preset=args.preset,
+            method=_diff(method.to_dict(), args.preset),
+            overlap_sampling=args.overlap_sampling,
+            save_replay=args.save_replay,
+        )
+        .learners(num_learners=0, num_gpus_per_learner=1 if args.learner_device == "cuda" else 0)
+        .debugging(seed=method.training.seed, log_level="ERROR")
+        .reporting(metrics_num_episodes_for_smoothing=100)
+    )
+    return cfg
+
+
+def _diff(full: dict[str, Any], preset: str) -> dict[str, Any]:
+    """The overrides that turn ``preset`` into ``full`` (so the config is rebuilt identically)."""
+    from wmrmoe_ray.core.config import MethodConfig
+
+    base = MethodConfig.from_preset(preset).to_dict()
+    out: dict[str, Any] = {}
+    for section, values in full.items():
+        changed = {k: v for k, v in values.items() if base[section].get(k) != v}
+        if changed:
+            out[section] = changed
+    return out
+
+
+def _get(result: dict[str, Any], path: tuple[str, ...]) -> float:
+    node: Any = result
+    for key in path:
+        if not isinstance(node, dict) or key not in node:
+            return math.nan
+        node = node[key]
+    try:
+        return float(node)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def result_row(result: dict[str, Any], wall_s: float) -> dict[str, float]:
+    row = {"iteration": float(result.get("training_iteration", math.nan)), "wall_s": wall_s}
+    for name, path in RESULT_COLUMNS.items():
+        row[name] = _get(result, path)
+    row["SR"] = row["SR"] * 100.0 if not math.isnan(row["SR"]) else math.nan
+    return row
+
+
+def save_checkpoint(algo: Any, ckpt: Path) -> None:
+    """Write the checkpoint to a temporary directory, then swap it in (never half-written)."""
+    tmp = ckpt.with_name(ckpt.name + ".tmp")
+    old = ckpt.with_name(ckpt.name + ".old")
+    for p in (tmp, old):
+        if p.exists():
+            shutil.rmtree(p)
+    algo.save_to_path(str(tmp.resolve()))  # WMRMoE adds wmrmoe_policy.pt
+    if ckpt.exists():
+        ckpt.rename(old)
+    tmp.rename(ckpt)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from wmrmoe_ray.cluster import init_ray
+    from wmrmoe_ray.eval.outputs import write_json
+
+    plan = prepare_train(args)
+    method, env_cfg, out, ckpt = plan["method"], plan["env_cfg"], plan["out"], plan["ckpt"]
+    if args.overwrite and out.exists():
+        for name in ("results.parquet", "config.json"):
+            if (out / name).exists():
+                (out / name).unlink()
+        if ckpt.exists():
+            shutil.rmtree(ckpt)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, float]] = []
+    if args.resume and (out / "results.parquet").exists():
+        rows = pq.read_table(out / "results.parquet").to_pylist()
+    if not args.resume:
+        write_json(
+            out / "config.json",
+            {
+                "method": method.to_dict(),
+                "env_config": env_cfg.to_dict(),
+                "preset": args.preset,
+                "runners": {
+                    "num_env_runners": args.num_env_runners,
+                    "num_envs_per_runner": args.num_envs_per_runner,
+                    "rollout_fragment_length": args.rollout_fragment_length,
+                    "overlap_sampling": args.overlap_sampling,
+                },
+                "learner_device": args.learner_device,
+                "argv": sys.argv,
+                "versions": versions(),
+            },
+        )
+    num_cpus = max(os.cpu_count() or 1, args.num_env_runners + 1)
+    ray = init_ray(args.address, num_cpus=num_cpus)
+    algo = None
+    t_start = time.perf_counter()
+    wall_offset = rows[-1]["wall_s"] if rows else 0.0
+    try:
+        algo = build_config(method, env_cfg, args).build_algo()
+        if args.resume:
+            algo.restore_from_path(str(ckpt.resolve()))
+            print(
+                f"resumed from {ckpt} at {algo._env_steps} env steps, iteration {algo.iteration}",
+                file=sys.stderr,
+            )
+        last_steps, last_t = algo._env_steps, time.perf_counter()
+        while algo._env_steps < args.stop_env_steps:
+            result = algo.train()
+            now = time.perf_counter()
+            row = result_row(result, wall_offset + now - t_start)
+            row["steps_per_s"] = (algo._env_steps - last_steps) / max(now - last_t, 1e-9)
+            last_steps, last_t = algo._env_steps, now
+            rows.append(row)
+            if not args.quiet:
+                print(_progress(row, args.stop_env_steps), file=sys.stderr, flush=True)
+            if algo.iteration % args.checkpoint_every == 0:
+                save_checkpoint(algo, ckpt)
+                _write_results(out, rows, pa, pq)
+        save_checkpoint(algo, ckpt)
+        _write_results(out, rows, pa, pq)
+    except KeyboardInterrupt:
+        if algo is not None:
+            save_checkpoint(algo, ckpt)
+            _write_results(out, rows, pa, pq)
+            print(
+                f"interrupted; checkpoint and results saved in {out} (continue with --resume)",
+                file=sys.stderr,
+            )
+        return 130
+    finally:
+        if algo is not None:
+            algo.stop()
+        ray.shutdown()
+    print(
+        f"trained to {int(rows[-1]['env_steps'])} env steps in {rows[-1]['wall_s']:.0f} s; "
+        f"checkpoint {ckpt}, results {out / 'results.parquet'}"
+    )
+    return 0
+
+
+def _write_results(out: Path, rows: list[dict[str, float]], pa: Any, pq: Any) -> None:
+    tmp = out / ".results.parquet.tmp"
+    pq.write_table(pa.Table.from_pylist(rows), tmp)
+    os.replace(tmp, out / "results.parquet")
+
+
+def _progress(row: dict[str, float], stop: int) -> str:
+    def f(x: float, fmt: str = "{:.1f}") -> str:
+        return "-" if math.isnan(x) else fmt.format(x)
+
+    return (
+        f"iter {int(row['iteration']):4d} | env steps {int(row['env_steps']):>8d}/{stop} "
+        f"| {f(row['steps_per_s'])} steps/s | SR {f(row['SR'])}% | AER {f(row['AER'])} "
+        f"| AEC {f(row['AEC'], '{:.2f}')} | lambda {f(row['lambda'], '{:.3f}')} "
+        f"| w rl/mem/rule {f(row['w_rl'], '{:.2f}')}/{f(row['w_memory'], '{:.2f}')}/"
+        f"{f(row['w_rule'], '{:.2f}')} | updates {f(row['learner_updates'], '{:.0f}')}"
+    )

@@ -1,0 +1,1 @@
+"""Sweeps on Ray Tune (layer 4): sweep files, trials, aggregation."""

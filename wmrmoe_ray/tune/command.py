@@ -1,0 +1,103 @@
+"""``wmrmoe tune FILE [--smoke] [--resume] [--address ADDR] [--out DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from wmrmoe_ray.cli import UsageError, parse_assignments
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "tune",
+        help="run a sweep file from tune_configs/ on Ray Tune",
+        description="Train every cell of a sweep on Ray Tune, evaluate each at the sweep's densities, "
+        "and aggregate into episodes.parquet, results.parquet and summary.md under --out.",
+    )
+    p.add_argument("file", help="sweep file, e.g. tune_configs/seeds.yaml")
+    p.add_argument("--smoke", action="store_true", help="apply the file's smoke: budgets (minutes)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier sweep in --out")
+    p.add_argument("--address", default=None, help="Ray cluster (host:port or auto); default: local")
+    p.add_argument("--out", default=None, help="output directory (default: runs/<name>)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evaluation workers")
+    p.add_argument(
+        "--set",
+        dest="spec_set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="sweep-file override, e.g. --set runners.num_env_runners=4 (repeatable)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_tune)
+
+
+def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
+    from wmrmoe_ray.cluster import check_address
+    from wmrmoe_ray.core.strict_config import ConfigError
+    from wmrmoe_ray.eval.policies import resolve
+    from wmrmoe_ray.tune.spec import load_spec
+
+    try:
+        spec = load_spec(args.file, smoke=args.smoke, overrides=parse_assignments(args.spec_set, "--set"))
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: give at least 1.")
+    out = Path(args.out or os.path.join("runs", spec.name + ("_smoke" if args.smoke else "")))
+    has_outputs = (out / "sweep.json").exists() or (out / "tune").exists()
+    if args.resume and args.overwrite:
+        raise UsageError("--resume and --overwrite contradict each other; pick one.")
+    if args.resume and spec.kind == "train" and not (out / "tune" / spec.name).exists():
+        raise UsageError(f"--resume: no sweep to continue in {out}; run without --resume to start one.")
+    if has_outputs and not (args.resume or args.overwrite):
+        raise UsageError(
+            f"--out {str(out)!r} already holds a sweep; pass --resume to continue it, --overwrite to "
+            "replace it, or choose another directory."
+        )
+    if spec.kind == "eval":
+        for ckpt in spec.checkpoints:
+            try:
+                resolve(ckpt)
+            except ValueError as exc:
+                raise UsageError(f"{args.file}: checkpoint {ckpt!r}: {exc}") from None
+    check_address(args.address)
+    return {"spec": spec, "out": out}
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from wmrmoe_ray.cluster import init_ray
+    from wmrmoe_ray.tune.sweep import run_sweep
+
+    plan = prepare_tune(args)
+    spec, out = plan["spec"], plan["out"]
+    if args.overwrite and out.exists():
+        for name in ("tune", "eval"):
+            if (out / name).exists():
+                shutil.rmtree(out / name)
+        for name in ("sweep.json", "episodes.parquet", "results.parquet", "summary.md"):
+            if (out / name).exists():
+                (out / name).unlink()
+    ray = init_ray(args.address, num_cpus=os.cpu_count() or 1)
+    try:
+        meta = run_sweep(
+            spec,
+            out,
+            resume=args.resume,
+            workers=args.workers,
+            progress=not args.no_progress,
+            smoke=args.smoke,
+        )
+    finally:
+        ray.shutdown()
+    print((out / "summary.md").read_text())
+    print(
+        f"sweep {spec.name}: {len(meta['trials'])} trial(s), wall {meta['wall_s']:.0f} s, results in {out}/",
+        file=sys.stderr,
+    )
+    return 0

@@ -1,0 +1,226 @@
+"""Sweep files (``tune_configs/*.yaml``): strict schema, smoke budgets, cells.
+
+A sweep is a set of *cells* (a grid over method/env settings, named ablations and seeds, or a
+search over ``d_H``), each trained by one Tune trial and then evaluated by the harness at the
+listed densities. ``kind: eval`` files evaluate given checkpoints instead of training.
+
+Cell parameters are dotted paths: ``planner.horizon`` (a :class:`MethodConfig` key),
+``env.density`` (a :class:`CMDPConfig` key) or ``ablation`` (a name from :data:`ABLATIONS`).
+``training.seed`` is the seed axis: tables report mean +- std over it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import yaml
+
+from wmrmoe_ray.core.config import MethodConfig
+from wmrmoe_ray.core.strict_config import ConfigError, check_range, from_mapping, to_dict
+from wmrmoe_ray.envs.config import CMDPConfig, density_factor
+
+ABLATIONS: dict[str, dict[str, Any]] = {
+    # paper Table "Ablation Study on MoE Components"
+    "full": {},
+    "no_router": {"planner": {"uniform_router": True}},
+    "no_rl_expert": {"planner": {"use_rl_expert": False}},
+    "no_gmm_expert": {"planner": {"use_memory_expert": False}},
+    "no_rule_expert": {"planner": {"use_rule_expert": False}},
+}
+SEED_KEY = "training.seed"
+
+
+@dataclass(frozen=True)
+class Budget:
+    stop_env_steps: int = 300_000  # per trial
+    eval_episodes: int = 100  # per density per trial
+    densities: tuple[str, ...] = ("low", "medium", "high")
+    checkpoint_every: int = 10  # training iterations between trial checkpoints
+
+    def validate(self) -> None:
+        check_range("budget.stop_env_steps", self.stop_env_steps, 1)
+        check_range("budget.eval_episodes", self.eval_episodes, 0)
+        check_range("budget.checkpoint_every", self.checkpoint_every, 1)
+        if not self.densities:
+            raise ConfigError("budget.densities is empty; list e.g. [low, medium, high].")
+        for d in self.densities:
+            density_factor(d)
+
+
+@dataclass(frozen=True)
+class Runners:
+    num_env_runners: int = 1
+    num_envs_per_runner: int = 1
+    rollout_fragment_length: int = 50
+    rollout_resource: str = ""  # custom resource each env runner needs (pins runners to nodes)
+
+    def validate(self) -> None:
+        check_range("runners.num_env_runners", self.num_env_runners, 0, 256)
+        check_range("runners.num_envs_per_runner", self.num_envs_per_runner, 1, 256)
+        check_range("runners.rollout_fragment_length", self.rollout_fragment_length, 1)
+
+
+@dataclass(frozen=True)
+class Search:
+    """Random search over one parameter (``d_H`` tuning)."""
+
+    param: str = "planner.cost_budget"
+    low: float = 0.0
+    high: float = 1.0
+    log: bool = False
+    num_samples: int = 8
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.low > self.high:
+            raise ConfigError(f"search low={self.low} > high={self.high}; swap them.")
+        if self.log and self.low <= 0:
+            raise ConfigError("search.log needs low > 0.")
+        check_range("search.num_samples", self.num_samples, 1, 10_000)
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """A pass/fail check on a cell's aggregate, reported (never used to filter results)."""
+
+    metric: Literal["SR", "AER", "AEC", "AS", "ATD"] = "SR"
+    op: Literal[">=", "<=", ">", "<"] = ">="
+    value: float = 0.0
+    density: str = "medium"
+    cell: str = ""  # "" = every cell; else a cell label such as "ablation=full"
+
+    def holds(self, x: float) -> bool:
+        return {">=": x >= self.value, "<=": x <= self.value, ">": x > self.value, "<": x < self.value}[
+            self.op
+        ]
+
+
+@dataclass(frozen=True)
+class Objective:
+    """Best cell = maximise ``metric`` at ``density`` subject to ``constraint``."""
+
+    metric: Literal["SR", "AER", "AEC", "AS", "ATD"] = "AER"
+    density: str = "medium"
+    constraint: Criterion = field(default_factory=lambda: Criterion("SR", ">=", 95.0, "medium"))
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    description: str
+    success: str  # the success criteria in words (paper reference)
+    kind: Literal["train", "eval"] = "train"
+    preset: str = "cpu"
+    env: dict[str, Any] = field(default_factory=dict)
+    method: dict[str, Any] = field(default_factory=dict)
+    runners: Runners = field(default_factory=Runners)
+    budget: Budget = field(default_factory=Budget)
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+    search: Search | None = None
+    objective: Objective | None = None
+    criteria: tuple[Criterion, ...] = ()
+    checkpoints: tuple[str, ...] = ()  # kind: eval
+    max_concurrent_trials: int = 0  # 0: as many as the cluster's resources allow
+    smoke: dict[str, Any] = field(default_factory=dict)  # overrides applied by --smoke
+
+    def validate(self) -> None:
+        if not self.name.replace("_", "").replace("-", "").isalnum():
+            raise ConfigError(f"name={self.name!r}: use letters, digits, - and _.")
+        self.runners.validate()
+        self.budget.validate()
+        if self.search is not None:
+            self.search.validate()
+        if self.kind == "eval":
+            if not self.checkpoints:
+                raise ConfigError("kind: eval needs `checkpoints:` (a list of checkpoint directories).")
+            if self.grid or self.search:
+                raise ConfigError("kind: eval takes no grid or search; list `checkpoints:` instead.")
+        for key, values in self.grid.items():
+            if not isinstance(values, list) or not values:
+                raise ConfigError(f"grid.{key} must be a non-empty list, got {values!r}.")
+            if key == "ablation":
+                unknown = [v for v in values if v not in ABLATIONS]
+                if unknown:
+                    raise ConfigError(f"grid.ablation: unknown {unknown}; choose from {sorted(ABLATIONS)}.")
+        if self.max_concurrent_trials < 0:
+            raise ConfigError("max_concurrent_trials must be >= 0.")
+        # every cell must build: the method and env configs are strict
+        for cell in self.cells():
+            cell_configs(self, cell)
+
+    # -- cells -----------------------------------------------------------------------------
+    def cells(self) -> list[dict[str, Any]]:
+        """The grid's cells (the search's end points stand in for its samples)."""
+        keys = list(self.grid)
+        cells = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*self.grid.values())]
+        cells = cells or [{}]
+        if self.search is not None:
+            cells = [{**c, self.search.param: v} for c in cells for v in (self.search.low, self.search.high)]
+        return cells
+
+
+def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[MethodConfig, CMDPConfig]:
+    """The method and env configs of one cell (strict; raises ConfigError naming the key)."""
+    method = _merge({}, spec.method)
+    env = dict(spec.env)
+    for key, value in cell.items():
+        if key == "ablation":
+            method = _merge(method, ABLATIONS[value])
+        elif key.startswith("env."):
+            env[key[4:]] = value
+        else:
+            method = _merge(method, _nest(key, value))
+    return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
+
+
+def cell_label(cell: dict[str, Any]) -> str:
+    parts = [f"{k}={v}" for k, v in cell.items() if k != SEED_KEY]
+    return ", ".join(parts) if parts else "all"
+
+
+def _nest(path: str, value: Any) -> dict[str, Any]:
+    out: Any = value
+    for part in reversed(path.split(".")):
+        out = {part: out}
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_spec(
+    path: str | os.PathLike[str], *, smoke: bool = False, overrides: dict[str, Any] | None = None
+) -> SweepSpec:
+    """Load and validate a sweep file; ``smoke`` merges its ``smoke:`` overrides, then ``overrides``."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ConfigError(f"sweep file {path!r} does not exist.")
+    try:
+        with open(path) as fh:
+            data = yaml.safe_load(fh) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc}).") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a sweep file is a mapping (name, description, ...).")
+    if smoke:
+        smoke_over = data.get("smoke") or {}
+        if not isinstance(smoke_over, dict):
+            raise ConfigError(f"{path}: smoke: must be a mapping of overrides.")
+        data = _merge(data, smoke_over)
+    data = _merge(data, overrides or {})
+    try:
+        spec = from_mapping(SweepSpec, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return spec
+
+
+def spec_dict(spec: SweepSpec) -> dict[str, Any]:
+    return to_dict(spec)

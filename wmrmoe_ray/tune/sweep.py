@@ -1,0 +1,200 @@
+"""``wmrmoe tune FILE``: train every cell on Ray Tune, evaluate, aggregate into one table.
+
+Layout under ``--out`` (default ``runs/<name>``):
+- ``tune/<name>/``: Tune's experiment (trial checkpoints; ``--resume`` restores it: finished trials
+  are not rerun, unfinished ones continue from their last checkpoint);
+- ``eval/<trial>.parquet``: the harness's per-episode records of each trial's final checkpoint
+  (cached, so a resumed sweep evaluates only what is missing);
+- ``episodes.parquet`` (all records), ``results.parquet`` (one row per cell x density),
+  ``summary.md`` (the paper's layout, mean +- std over seeds), ``sweep.json`` (spec, criteria,
+  best cell and front for searches, runner nodes, wall time).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from wmrmoe_ray.eval.outputs import read_parquet_records, write_json, write_parquet, write_text
+from wmrmoe_ray.tune.spec import SEED_KEY, SweepSpec, cell_configs, cell_label, spec_dict
+
+
+def param_space(spec: SweepSpec) -> dict[str, Any]:
+    from ray import tune
+
+    cell: dict[str, Any] = {k: tune.grid_search(list(v)) for k, v in spec.grid.items()}
+    if spec.search is not None:
+        s = spec.search
+        cell[s.param] = tune.loguniform(s.low, s.high) if s.log else tune.uniform(s.low, s.high)
+    return {"spec": spec_dict(spec), "cell": cell}
+
+
+def trial_resources(spec: SweepSpec) -> Any:
+    from ray import tune
+
+    runner: dict[str, float] = {"CPU": 1.0}
+    if spec.runners.rollout_resource:
+        runner[spec.runners.rollout_resource] = 1.0
+    return tune.PlacementGroupFactory([{"CPU": 1.0}] + [runner] * spec.runners.num_env_runners)
+
+
+def run_train_sweep(
+    spec: SweepSpec, out: Path, *, resume: bool, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Fit (or resume) the Tune experiment; returns one dict per trial with its final checkpoint."""
+    from ray import tune
+
+    from wmrmoe_ray.tune.trial import train_trial
+
+    storage = (out / "tune").resolve()
+    trainable = tune.with_resources(train_trial, trial_resources(spec))
+    exp_dir = storage / spec.name
+    if resume:
+        if not tune.Tuner.can_restore(str(exp_dir)):
+            raise FileNotFoundError(
+                f"--resume: no Tune experiment at {exp_dir}; run without --resume to start the sweep."
+            )
+        tuner = tune.Tuner.restore(
+            str(exp_dir), trainable=trainable, resume_unfinished=True, resume_errored=True
+        )
+    else:
+        tuner = tune.Tuner(
+            trainable,
+            param_space=param_space(spec),
+            tune_config=tune.TuneConfig(
+                num_samples=spec.search.num_samples if spec.search else 1,
+                max_concurrent_trials=spec.max_concurrent_trials or None,
+                search_alg=None,
+            ),
+            run_config=tune.RunConfig(
+                name=spec.name,
+                storage_path=str(storage),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+                failure_config=tune.FailureConfig(max_failures=1),
+                verbose=1 if progress else 0,
+            ),
+        )
+    grid = tuner.fit()
+    trials = []
+    unfinished = []
+    for result in grid:
+        if result.error is not None:
+            raise RuntimeError(f"trial {result.path} failed: {result.error}")
+        steps = (result.metrics or {}).get("env_steps") or 0
+        if steps < spec.budget.stop_env_steps:
+            unfinished.append(os.path.basename(result.path))
+        cell = dict(result.config["cell"])
+        trials.append(
+            {
+                "trial_id": os.path.basename(result.path),
+                "cell": cell,
+                "checkpoint": result.checkpoint.path if result.checkpoint else None,
+                "metrics": {
+                    k: result.metrics.get(k)
+                    for k in ("env_steps", "SR", "AER", "AEC", "lambda", "runner_nodes", "wall_s")
+                },
+            }
+        )
+    return trials
+
+
+def evaluate_trials(
+    spec: SweepSpec, out: Path, trials: list[dict[str, Any]], workers: int, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Harness evaluation of each trial's final checkpoint at every density (cached per trial)."""
+    from wmrmoe_ray.eval.harness import make_tasks, run_tasks
+    from wmrmoe_ray.eval.policies import resolve
+
+    cache = out / "eval"
+    cache.mkdir(parents=True, exist_ok=True)
+    records: list[dict[str, Any]] = []
+    for trial in trials:
+        file = cache / f"{trial['trial_id']}.parquet"
+        if file.exists():
+            records.extend(read_parquet_records(file))
+            continue
+        if spec.budget.eval_episodes == 0:
+            continue
+        if not trial["checkpoint"]:
+            raise RuntimeError(f"trial {trial['trial_id']} left no checkpoint to evaluate")
+        policy = resolve(trial["checkpoint"])
+        _, env_cfg = cell_configs(spec, trial["cell"])
+        configs = [env_cfg.replace(density=_density_value(d)) for d in spec.budget.densities]
+        tasks = make_tasks(configs, spec.budget.eval_episodes, 0)
+        recs = run_tasks(policy, tasks, workers, progress=progress)
+        for r in recs:
+            r["trial_id"] = trial["trial_id"]
+            r["cell"] = cell_label(trial["cell"])
+            r["train_seed"] = int(trial["cell"].get(SEED_KEY, spec_seed(spec)))
+            for k, v in trial["cell"].items():
+                r[f"param_{k}"] = str(v)
+        write_parquet(file, recs)
+        records.extend(recs)
+    return records
+
+
+def spec_seed(spec: SweepSpec) -> int:
+    return int(spec.method.get("training", {}).get("seed", 0))
+
+
+def _density_value(d: str) -> Any:
+    return d if d in ("low", "medium", "high") else float(d)
+
+
+def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = True) -> list[dict[str, Any]]:
+    from wmrmoe_ray.eval.harness import make_tasks, run_tasks
+    from wmrmoe_ray.eval.policies import resolve
+
+    records: list[dict[str, Any]] = []
+    base_env = cell_configs(spec, {})[1]
+    configs = [base_env.replace(density=_density_value(d)) for d in spec.budget.densities]
+    for i, ckpt in enumerate(spec.checkpoints):
+        policy = resolve(ckpt)
+        recs = run_tasks(
+            policy, make_tasks(configs, spec.budget.eval_episodes, 0), workers, progress=progress
+        )
+        for r in recs:
+            r["trial_id"] = f"checkpoint_{i}"
+            r["cell"] = policy.label
+            r["train_seed"] = 0
+        records.extend(recs)
+    return records
+
+
+def run_sweep(
+    spec: SweepSpec, out: Path, *, resume: bool, workers: int, progress: bool = True, smoke: bool = False
+) -> dict[str, Any]:
+    """The whole sweep (Ray must be initialised); writes the outputs listed in the module doc."""
+    from wmrmoe_ray.report.sweep_table import aggregate_cells, best_and_front, check_criteria, sweep_markdown
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    if spec.kind == "eval":
+        trials: list[dict[str, Any]] = []
+        records = run_eval_sweep(spec, out, workers, progress)
+    else:
+        trials = run_train_sweep(spec, out, resume=resume, progress=progress)
+        records = evaluate_trials(spec, out, trials, workers, progress)
+    cells = aggregate_cells(records)
+    criteria = check_criteria(spec, cells)
+    best = best_and_front(spec, cells) if spec.objective else None
+    write_parquet(out / "episodes.parquet", records)
+    write_parquet(out / "results.parquet", cells)
+    write_text(out / "summary.md", sweep_markdown(spec, cells, criteria, best))
+    nodes = sorted({n for t in trials for n in str(t["metrics"].get("runner_nodes") or "").split(",") if n})
+    meta = {
+        "spec": spec_dict(spec),
+        "smoke": smoke,
+        "trials": trials,
+        "criteria": criteria,
+        "best": best,
+        "runner_nodes": nodes,
+        "wall_s": time.perf_counter() - t0,
+        "argv": sys.argv,
+    }
+    write_json(out / "sweep.json", json.loads(json.dumps(meta, default=str)))
+    return meta
