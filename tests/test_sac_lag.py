@@ -45,6 +45,8 @@ def test_implements_the_actor_protocol_and_shapes():
     assert traj.log_prob.shape == traj.reward.shape == traj.cost.shape == traj.cont.shape == (B, h)
     a = expert.sample(torch.randn(4, 7, wm.feat_dim))
     assert a.shape == (4, 7, 2) and a.abs().max() <= 1.0
+    v_r, v_c = expert.values(torch.randn(4, 7, wm.feat_dim))
+    assert v_r.shape == v_c.shape == (4, 7)
 
 
 @pytest.mark.parametrize("objective", ["value", "lambda_return"])

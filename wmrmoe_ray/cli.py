@@ -227,6 +227,7 @@ DELEGATED = {
     # "wmrmoe <name> ARGS..." -> <module>.main(ARGS) -> exit code; each parses its own arguments
     "bench env": ("wmrmoe_ray.bench.env", "steps/s of the stock and fast simulators"),
     "bench planner": ("wmrmoe_ray.bench.planner", "planning latency and achieved FLOP/s"),
+    "bench train": ("wmrmoe_ray.bench.train", "sampling, learner and memory figures of training"),
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
 }
 

@@ -51,10 +51,6 @@ class Agent:
         self.cfg = cfg
         self.device = parts.world_model.device
 
-    def _critic(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        expert = self.parts.expert
-        return expert.critic_r(feat).squeeze(-1), expert.critic_c(feat).squeeze(-1)
-
     # -- state ---------------------------------------------------------------------------
     def initial_state(self, batch: int) -> dict[str, torch.Tensor]:
         wm, pc = self.parts.world_model, self.cfg.planner
@@ -108,7 +104,7 @@ class Agent:
                 router=None if self.cfg.planner.uniform_router else parts.router,
                 memory=memory,
                 lagrange_lambda=float(lagrange_lambda),
-                critic=self._critic if self.cfg.planner.terminal_value else None,
+                critic=parts.expert.values if self.cfg.planner.terminal_value else None,
             )
             action, memory, tr = result.action, result.memory, result.trace
             n = tr.candidate_expert.shape[1]

@@ -184,6 +184,10 @@ class LongTermExpert(nn.Module):
     def sample(self, feat: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return self.actor.sample(feat, generator)
 
+    def values(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(v^r, v^c)`` of the online critics, ``(...)`` each (the planner's ``critic=`` callable)."""
+        return self.critic_r(feat).squeeze(-1), self.critic_c(feat).squeeze(-1)
+
     def actor_parameters(self) -> list[nn.Parameter]:
         return list(self.actor.parameters())
 

@@ -10,6 +10,7 @@ extra model outputs and are stored with the episodes.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,9 @@ class WMRMoERLModule(TorchRLModule):
         self.agent = Agent(parts, self.method_cfg)
         self._generator = torch.Generator().manual_seed(self.method_cfg.training.seed)
         self._initial_state_np: dict[str, np.ndarray] | None = None
+        self.act_seconds = 0.0  # time spent in Agent.step (the planner's share of sampling)
+        self.act_calls = 0
+        self.force_mode: str | None = None  # benchmarks: act in this mode whatever the step count
 
     # -- RLlib API -----------------------------------------------------------------------
     def get_initial_state(self) -> dict[str, np.ndarray]:
@@ -58,6 +62,8 @@ class WMRMoERLModule(TorchRLModule):
 
     def _forward_exploration(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         training = self.method_cfg.training
+        if self.force_mode is not None:
+            return self._act(batch, mode=self.force_mode, noise=0.0)
         t = int(kwargs.get("t", 0) or 0)
         if t < training.planner_start_steps:
             return self._act(batch, mode=training.prefill_policy, noise=training.prefill_noise)
@@ -78,6 +84,7 @@ class WMRMoERLModule(TorchRLModule):
             is_first = torch.zeros(B)
         is_first = torch.as_tensor(is_first).reshape(B)
         state = {k: torch.as_tensor(v) for k, v in batch[Columns.STATE_IN].items()}
+        t0 = time.perf_counter()
         action, next_state, trace = self.agent.step(
             state,
             obs,
@@ -87,6 +94,8 @@ class WMRMoERLModule(TorchRLModule):
             mode=mode,  # type: ignore[arg-type]
             noise=noise,
         )
+        self.act_seconds += time.perf_counter() - t0
+        self.act_calls += 1
         out: dict[str, Any] = {Columns.ACTIONS: action[:, None], Columns.STATE_OUT: next_state}
         for key in TRACE_COLUMNS:
             out[f"trace_{key}"] = trace[key][:, None]

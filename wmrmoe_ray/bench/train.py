@@ -1,0 +1,212 @@
+"""Training-system benchmark (issue 5): sampling throughput, planner share, learner speed, memory.
+
+``wmrmoe bench train [--preset cpu] [--seconds 60] [--json]`` measures, on this machine:
+
+- env steps/s of sampling with 1 and with 2 env runners (planning from the first step, no learner
+  updates, so that the two figures compare sampling alone), and their ratio;
+- the planner's share of sampling time (time inside ``Agent.step`` / wall time of ``sample()``);
+- learner updates/s on replayed ``B x T`` batches (local learner, this process);
+- peak resident memory of one env runner process and of the learner process;
+- replay memory per stored env step, measured on a 100 000-step buffer, and the 1 000 000-step
+  figure it implies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _config(preset: str, runners: int, method: dict[str, Any]) -> Any:
+    from wmrmoe_ray.envs import ENV_ID
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
+    return (
+        WMRMoEConfig()
+        .environment(ENV_ID, env_config={})
+        .env_runners(num_env_runners=runners, num_envs_per_env_runner=1, rollout_fragment_length=50)
+        .training(preset=preset, method=method)
+        .debugging(log_level="ERROR")
+    )
+
+
+NO_UPDATES = {"training": {"prefill_steps": 10**9, "planner_start_steps": 10**9}}
+
+
+def sampling(preset: str, runners: int, seconds: float) -> dict[str, float]:
+    """Env steps/s of sampling alone with ``runners`` env runners (the module plans every step)."""
+    algo = _config(preset, runners, NO_UPDATES).build_algo()
+    try:
+        group = algo.env_runner_group
+
+        def one(r: Any) -> tuple[float, int, float, float]:
+            r.module.force_mode = "plan"  # plan from the first step (weights do not change the cost)
+            a0 = r.module.act_seconds
+            t0 = time.perf_counter()
+            eps = r.sample()
+            dt = time.perf_counter() - t0
+            return dt, sum(len(e) for e in eps), r.module.act_seconds - a0, _peak_rss_mb()
+
+        group.foreach_env_runner(one, local_env_runner=False)  # warm-up (env creation, first plans)
+        t0 = time.perf_counter()
+        steps, act, busy, rss = 0, 0.0, 0.0, 0.0
+        while time.perf_counter() - t0 < seconds:
+            for dt, n, a, r in group.foreach_env_runner(one, local_env_runner=False):
+                steps += n
+                act += a
+                busy += dt
+                rss = max(rss, r)
+        wall = time.perf_counter() - t0
+        return {
+            "runners": runners,
+            "env_steps": steps,
+            "wall_s": wall,
+            "steps_per_s": steps / wall,
+            "planner_share": act / busy,
+            "runner_peak_rss_mb": rss,
+        }
+    finally:
+        algo.stop()
+
+
+def learner(preset: str, seconds: float) -> dict[str, float]:
+    from ray.rllib.policy.sample_batch import SampleBatch
+
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+    from wmrmoe_ray.rllib.episodes import replay_columns
+    from wmrmoe_ray.rllib.replay import SequenceReplay
+
+    cfg = MethodConfig.from_preset(preset)
+    wm = cfg.world_model
+    algo = _config(preset, 0, {}).build_algo()
+    try:
+        replay = SequenceReplay(20_000, wm.obs_dim, wm.action_dim, replay_columns())
+        env = HighwayCMDPEnv()
+        rng = np.random.default_rng(0)
+        while len(replay) < 5 * wm.seq_len:  # real env rows under random actions
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+            rows: dict[str, list[Any]] = {k: [] for k in replay.spec}
+            prev, done, first = np.zeros(2, np.float32), False, True
+            rew = cost = 0.0
+            while True:
+                for k in replay.spec:
+                    rows[k].append(np.zeros(replay.spec[k][0], np.float32))
+                rows["obs"][-1], rows["prev_action"][-1] = obs, prev
+                rows["reward"][-1], rows["cost"][-1] = np.float32(rew), np.float32(cost)
+                rows["is_first"][-1] = np.bool_(first)
+                rows["cont"][-1] = np.float32(1.0)
+                if done:
+                    break
+                prev = rng.uniform(-1, 1, 2).astype(np.float32) * [1.0, 0.1]
+                obs, rew, term, trunc, info = env.step(prev)
+                cost, done, first = info["cost"], term or trunc, False
+            rows["cont"][-1] = np.float32(0.0 if term else 1.0)
+            replay.add_episode({k: np.stack(v) for k, v in rows.items()})
+        batch = SampleBatch(replay.sample(wm.batch_size, wm.seq_len)).as_multi_agent()
+        algo.learner_group.update(batch=batch)  # warm-up
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            batch = SampleBatch(replay.sample(wm.batch_size, wm.seq_len)).as_multi_agent()
+            algo.learner_group.update(batch=batch)
+            n += 1
+        wall = time.perf_counter() - t0
+        return {
+            "updates": n,
+            "wall_s": wall,
+            "updates_per_s": n / wall,
+            "replayed_steps_per_update": wm.batch_size * wm.seq_len,
+            "learner_peak_rss_mb": _peak_rss_mb(),
+        }
+    finally:
+        algo.stop()
+
+
+def replay_memory(steps: int = 100_000) -> dict[str, float]:
+    from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT
+    from wmrmoe_ray.rllib.episodes import replay_columns
+    from wmrmoe_ray.rllib.replay import SequenceReplay
+
+    before = _current_rss_mb()
+    rb = SequenceReplay(steps, DEFAULT_LAYOUT.obs_dim, ACTION_DIM, replay_columns())
+    ep = {k: np.ones((200, *shape), dtype=dt) for k, (shape, dt) in rb.spec.items()}
+    ep["is_first"][:] = False
+    ep["is_first"][0] = True
+    while rb.steps_added < steps:
+        rb.add_episode(ep)
+    after = _current_rss_mb()
+    per_step = rb.nbytes / steps
+    return {
+        "steps": steps,
+        "bytes_per_step": per_step,
+        "rss_delta_mb": after - before,
+        "rss_bytes_per_step": (after - before) * 2**20 / steps,
+        "implied_1m_steps_mib": per_step * 1_000_000 / 2**20,
+    }
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _current_rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        pages = int(fh.read().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="wmrmoe bench train", description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--seconds", type=float, default=60.0, help="measurement time per figure")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    import torch
+
+    from wmrmoe_ray.cluster import init_ray
+
+    torch.set_num_threads(1)
+    ray = init_ray(None, num_cpus=3)
+    try:
+        one = sampling(args.preset, 1, args.seconds)
+        two = sampling(args.preset, 2, args.seconds)
+        learn = learner(args.preset, args.seconds)
+    finally:
+        ray.shutdown()
+    out = {
+        "preset": args.preset,
+        "sampling_1_runner": one,
+        "sampling_2_runners": two,
+        "speedup_2_over_1": two["steps_per_s"] / one["steps_per_s"],
+        "learner": learn,
+        "replay": replay_memory(),
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(
+            f"sampling: 1 runner {one['steps_per_s']:.1f} steps/s, 2 runners {two['steps_per_s']:.1f} "
+            f"steps/s, ratio {out['speedup_2_over_1']:.2f}; planner share {one['planner_share']:.2f} / "
+            f"{two['planner_share']:.2f}"
+        )
+        print(
+            f"learner: {learn['updates_per_s']:.2f} updates/s of {learn['replayed_steps_per_update']} "
+            f"replayed steps; peak RSS learner {learn['learner_peak_rss_mb']:.0f} MB, runner "
+            f"{one['runner_peak_rss_mb']:.0f} MB"
+        )
+        r = out["replay"]
+        print(
+            f"replay: {r['bytes_per_step']:.0f} B/step (RSS {r['rss_bytes_per_step']:.0f} B/step at "
+            f"{r['steps']} steps) -> {r['implied_1m_steps_mib']:.0f} MiB for 1 000 000 steps"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
