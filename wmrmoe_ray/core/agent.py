@@ -9,13 +9,17 @@ this, so what is evaluated is exactly what was trained.
 The agent state is a flat dict of tensors with leading dim B (RLlib keeps it per env between
 steps): the RSSM ``deter`` and ``stoch``, ``prev_action``, and the planner memory (``mem_*``).
 
-Modes: ``"plan"`` (GMM-CCEM), ``"rule"`` (the IDM-MOBIL expert plus Gaussian noise: the prefill
-policy before the world model has trained) and ``"random"`` (uniform actions). Every mode updates
-the posterior, so switching modes mid-episode is seamless.
+Modes: ``"plan"`` (GMM-CCEM), ``"rule"`` (the IDM-MOBIL expert plus Gaussian noise),
+``"explore"`` (the prefill policy: the rule expert plus noise, in a fraction of the episodes an
+aggressive variant of it (higher desired speed, short headway), and *bursts* of one action held
+for several steps, half of them swerves, so that the world model sees road departures and
+collisions before the planner relies on its cost predictions) and ``"random"`` (uniform actions).
+Every mode updates the posterior, so switching modes mid-episode is seamless.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import torch
@@ -24,8 +28,9 @@ from wmrmoe_ray.core.config import MethodConfig, MethodParts
 from wmrmoe_ray.core.experts import PlannerMemory
 from wmrmoe_ray.core.planner import plan
 from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
+from wmrmoe_ray.core.rule_expert import RuleExpert
 
-Mode = Literal["plan", "rule", "random"]
+Mode = Literal["plan", "explore", "rule", "random"]
 
 TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
     # what the learner needs for router distillation (eq. L_gate), per step
@@ -50,6 +55,13 @@ class Agent:
         self.parts = parts
         self.cfg = cfg
         self.device = parts.world_model.device
+        t = cfg.training
+        self._aggressive = RuleExpert(
+            parts.rule.layout,
+            dataclasses.replace(
+                parts.rule.cfg, v0=t.prefill_aggressive_v0, time_wanted=t.prefill_aggressive_headway
+            ),
+        )
 
     # -- state ---------------------------------------------------------------------------
     def initial_state(self, batch: int) -> dict[str, torch.Tensor]:
@@ -62,6 +74,10 @@ class Agent:
             "deter": latent["deter"].clone(),
             "stoch": latent["stoch"].clone(),
             "prev_action": torch.zeros(batch, pc.action_dim, device=self.device),
+            # "explore" prefill: steps left in the current burst, its action, aggressive episode
+            "burst_left": torch.zeros(batch, device=self.device),
+            "burst_action": torch.zeros(batch, pc.action_dim, device=self.device),
+            "aggressive": torch.zeros(batch, device=self.device),
         }
         state.update({f"mem_{k}": v.clone() for k, v in memory.as_dict().items()})
         state["mem_valid"] = state["mem_valid"].float()
@@ -122,6 +138,8 @@ class Agent:
             )
         elif mode == "rule":
             action = parts.rule(obs)
+        elif mode == "explore":
+            action, extra = self._explore(state, obs, first, generator)
         elif mode == "random":
             action = torch.rand(B, self.cfg.planner.action_dim, generator=generator, device=self.device)
             action = 2.0 * action - 1.0
@@ -130,14 +148,47 @@ class Agent:
         if noise > 0.0:
             eps = torch.randn(action.shape, generator=generator, device=self.device)
             action = action + noise * eps
+        if mode == "explore":  # bursts replace the noisy rule action while they last
+            in_burst = extra["burst_left"] > 0
+            action = torch.where(in_burst[:, None], extra["burst_action"], action)
+            extra["burst_left"] = (extra["burst_left"] - 1).clamp(min=0)
         action = action.clamp(-1.0, 1.0)
 
         next_state = {
             "deter": post["deter"],
             "stoch": post["stoch"],
             "prev_action": action,
+            "burst_left": state["burst_left"],
+            "burst_action": state["burst_action"],
+            "aggressive": state["aggressive"],
         }
+        if mode == "explore":
+            next_state.update(extra)
         mem = memory.as_dict()
         mem["valid"] = mem["valid"].float()
         next_state.update({f"mem_{k}": v for k, v in mem.items()})
         return action, next_state, trace
+
+    def _explore(
+        self, state: dict[str, torch.Tensor], obs: torch.Tensor, first: torch.Tensor, gen: torch.Generator
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The "explore" prefill policy's mean action and its updated burst/episode state."""
+        t, dev = self.cfg.training, self.device
+        B = obs.shape[0]
+
+        def u(*shape: int) -> torch.Tensor:
+            return torch.rand(*shape, generator=gen, device=dev)
+
+        aggressive = torch.where(first, (u(B) < t.prefill_aggressive_prob).float(), state["aggressive"])
+        burst_left = torch.where(first, torch.zeros(B, device=dev), state["burst_left"])
+        action = torch.where(aggressive[:, None] > 0.5, self._aggressive(obs), self.parts.rule(obs))
+        start = (burst_left <= 0) & (u(B) < t.prefill_burst_prob)
+        lo, hi = t.prefill_burst_len
+        length = torch.floor(lo + u(B) * (hi - lo + 1)).clamp(max=hi)
+        swerve = u(B) < 0.5
+        swerve_action = torch.stack([2 * u(B) - 1, t.prefill_burst_steer * (2 * u(B) - 1)], -1)
+        accel_action = torch.stack([0.3 + 0.7 * u(B), torch.zeros(B, device=dev)], -1)
+        new_action = torch.where(swerve[:, None], swerve_action, accel_action)
+        burst_action = torch.where(start[:, None], new_action, state["burst_action"])
+        burst_left = torch.where(start, length, burst_left)
+        return action, {"burst_left": burst_left, "burst_action": burst_action, "aggressive": aggressive}

@@ -48,14 +48,23 @@ class TrainingConfig:
     replay_capacity: int = 1_000_000  # env steps kept in the replay buffer
     training_ratio: float = 64.0  # replayed steps (B * T per update) per env step sampled
     prefill_steps: int = 5_000  # env steps collected with the prefill policy before the first update
-    prefill_policy: Literal["rule", "random"] = "rule"  # acts until the planner takes over
+    # acts until the planner takes over; "explore" = rule expert + noise + bursts + an aggressive
+    # variant (core/agent.py), so the world model sees departures and collisions before planning
+    prefill_policy: Literal["explore", "rule", "random"] = "explore"
     prefill_noise: float = 0.3  # std of Gaussian noise on the prefill policy's action (collisions)
+    prefill_burst_prob: float = 0.03  # "explore": per-step probability to start a burst of one action
+    prefill_burst_len: tuple[int, int] = (5, 20)  # [steps] burst length range
+    prefill_burst_steer: float = 0.4  # bound of a swerving burst's steering [normalised action]
+    prefill_aggressive_prob: float = 0.5  # "explore": episodes driven by an aggressive rule expert
+    prefill_aggressive_v0: float = 36.0  # [m/s] its desired speed
+    prefill_aggressive_headway: float = 0.4  # [s] its time headway
     planner_start_steps: int = 10_000  # env steps before the planner acts (world model warm by then)
     explore_noise: float = 0.0  # std of Gaussian noise on the planned action while training
     lagrange_source: Literal["critic", "episodes"] = "critic"  # J_c of the dual step (lagrange.py)
     lagrange_every: int = 1  # learner updates per dual step on lambda
     target_every: int = 1  # learner updates per EMA step of the slow critics
     router_start_steps: int = 10_000  # env steps before router distillation (needs planner traces)
+    imagine_starts: int = 0  # posterior states the expert imagines from per update (0: all B * T)
     seed: int = 0
 
     def validate(self) -> None:
@@ -63,11 +72,20 @@ class TrainingConfig:
         check_range("training.training_ratio", self.training_ratio, 0.0, lo_open=True)
         check_range("training.prefill_steps", self.prefill_steps, 0)
         check_range("training.prefill_noise", self.prefill_noise, 0.0, 2.0)
+        check_range("training.prefill_burst_prob", self.prefill_burst_prob, 0.0, 1.0)
+        lo, hi = self.prefill_burst_len
+        if not 1 <= lo <= hi:
+            raise ConfigError(f"training.prefill_burst_len={[lo, hi]} must be [low >= 1, high >= low].")
+        check_range("training.prefill_burst_steer", self.prefill_burst_steer, 0.0, 1.0)
+        check_range("training.prefill_aggressive_prob", self.prefill_aggressive_prob, 0.0, 1.0)
+        check_range("training.prefill_aggressive_v0", self.prefill_aggressive_v0, 1.0, 60.0)
+        check_range("training.prefill_aggressive_headway", self.prefill_aggressive_headway, 0.01, 5.0)
         check_range("training.planner_start_steps", self.planner_start_steps, 0)
         check_range("training.explore_noise", self.explore_noise, 0.0, 2.0)
         check_range("training.lagrange_every", self.lagrange_every, 1)
         check_range("training.target_every", self.target_every, 1)
         check_range("training.router_start_steps", self.router_start_steps, 0)
+        check_range("training.imagine_starts", self.imagine_starts, 0)
         check_range("training.seed", self.seed, 0)
         if self.planner_start_steps < self.prefill_steps:
             raise ConfigError(
@@ -220,8 +238,20 @@ PRESETS: dict[str, dict[str, Any]] = {
             "elites": 24,
             "components": 3,
             "em_iters": 3,
+            # the heaviest final component's mean, not the single best candidate: under a young
+            # world model the argmax over 128 noisy return estimates picks outliers
+            "execute": "top_component",
         },
         "router": {"hidden": 32},
+        # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
+        # ratio; docs/WORLD_MODEL.md: about 3 000 updates give a usable cost model) and 8 000 more
+        # before the planner relies on it (measured: with 250-400 updates it drove off the road).
+        "training": {
+            "prefill_steps": 40_000,
+            "planner_start_steps": 48_000,
+            "router_start_steps": 48_000,
+            "imagine_starts": 256,  # a random quarter of the B x T = 1024 posteriors (halves an update)
+        },
     },
     "paper": {
         "world_model": {

@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 from ray.rllib.core.learner.torch.torch_learner import TorchLearner
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from wmrmoe_ray.core.lagrange import Lagrange
 from wmrmoe_ray.core.router import gate_loss
@@ -26,6 +27,7 @@ class WMRMoETorchLearner(TorchLearner):
         self._lagrange: dict[str, Lagrange] = {}
         self._cost_estimate: dict[str, float] = {}
         self._updates = 0
+        self._env_steps = 0  # from the last update's timesteps (router_start_steps)
 
     def _lag(self, module_id: str) -> Lagrange:
         if module_id not in self._lagrange:
@@ -84,7 +86,12 @@ class WMRMoETorchLearner(TorchLearner):
 
         # Long-term expert on imagined trajectories from every posterior state.
         start = {k: v.reshape(-1, *v.shape[2:]) for k, v in posts.items()}
-        traj = mod.expert.imagine(mod.world_model, start)
+        n_start = cfg.training.imagine_starts
+        imag_start = start
+        if 0 < n_start < batch["obs"].shape[0] * batch["obs"].shape[1]:
+            pick = torch.randperm(batch["obs"].shape[0] * batch["obs"].shape[1])[:n_start]
+            imag_start = {k: v[pick] for k, v in start.items()}
+        traj = mod.expert.imagine(mod.world_model, imag_start)
         critic_loss, critic_metrics = mod.expert.critic_loss(traj)
         actor_loss, actor_metrics = mod.expert.actor_loss(traj, mod.lagrange_lambda)
         metrics |= critic_metrics | actor_metrics
@@ -93,7 +100,7 @@ class WMRMoETorchLearner(TorchLearner):
         # Router distillation on the replayed steps where the planner acted.
         total = wm_loss + critic_loss + actor_loss
         planned = batch["trace_planned"].reshape(-1) > 0.5
-        if bool(planned.any()):
+        if self._env_steps >= cfg.training.router_start_steps and bool(planned.any()):
             feat = mod.world_model.features(start)[planned].detach()
             take = {
                 k: batch[f"trace_{k}"].reshape(-1, *batch[f"trace_{k}"].shape[2:])[planned].float()
@@ -118,6 +125,7 @@ class WMRMoETorchLearner(TorchLearner):
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
         super().after_gradient_based_update(timesteps=timesteps)
         self._updates += 1
+        self._env_steps = int(timesteps.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, self._env_steps) or 0)
         for module_id in self.module.keys():  # noqa: SIM118 (MultiRLModule iterates differently)
             mod = self.module[module_id].unwrapped()
             training = mod.method_cfg.training
