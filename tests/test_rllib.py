@@ -147,6 +147,11 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
     updates = [r["learner_updates"] for r in rows]
     assert updates[len(rows1)] >= updates[len(rows1) - 1]  # counters continue, not restart
     assert json.loads((out / "config.json").read_text())["preset"] == "debug"
+    placement = json.loads((out / "placement.json").read_text())  # one entry per start
+    assert [p["started_at_env_steps"] for p in placement] == [0, 60]
+    assert [r["worker_index"] for r in placement[-1]["env_runners"]] == [1]
+    assert placement[-1]["env_runners"][0]["pid"] != placement[0]["env_runners"][0]["pid"]
+    assert "env runner(s) on 1 of 1 node(s)" in second.stderr
     # bad resume input is refused before Ray starts
     bad = subprocess.run(
         [sys.executable, *common[:-4], "--stop-env-steps", "120", "--resume", "--set", "planner.horizon=4"],

@@ -229,14 +229,21 @@ DELEGATED = {
     "bench planner": ("wmrmoe_ray.bench.planner", "planning latency and achieved FLOP/s"),
     "bench train": ("wmrmoe_ray.bench.train", "sampling, learner and memory figures of training"),
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
+    "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
+    "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
 }
 
 
-def _delegate(args: argparse.Namespace) -> int:
+def _entry(spec: str) -> Any:
+    """``"package.module"`` -> its ``main``; ``"package.module:func"`` -> ``func``."""
     import importlib
 
-    module = importlib.import_module(args.delegate_module)
-    return int(module.main(args.rest) or 0)
+    module, _, func = spec.partition(":")
+    return getattr(importlib.import_module(module), func or "main")
+
+
+def _delegate(args: argparse.Namespace) -> int:
+    return int(_entry(args.delegate_module)(args.rest) or 0)
 
 
 def _delegated_parsers(sub: argparse._SubParsersAction) -> None:
@@ -274,10 +281,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, (module, _) in DELEGATED.items():
         words = name.split()
         if argv[: len(words)] == words:
-            import importlib
-
             # the module parses its own arguments (argparse.REMAINDER would drop leading options)
-            return int(importlib.import_module(module).main(argv[len(words) :]) or 0)
+            return int(_entry(module)(argv[len(words) :]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -70,6 +70,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     p.add_argument("--learner-device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--gpus-per-env-runner", type=float, default=0.0, help="fractional GPUs per runner")
+    p.add_argument(
+        "--rollout-resource",
+        default="",
+        help="custom Ray resource each env runner needs, e.g. `rollout` (places runners on the nodes "
+        "that carry it; cluster.yaml's cpu_rollout nodes do)",
+    )
     p.add_argument("--method-config", default=None, help="YAML file of method overrides")
     p.add_argument(
         "--set",
@@ -175,6 +181,7 @@ def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
             num_envs_per_env_runner=args.num_envs_per_runner,
             rollout_fragment_length=args.rollout_fragment_length,
             num_gpus_per_env_runner=args.gpus_per_env_runner,
+            custom_resources_per_env_runner={args.rollout_resource: 1} if args.rollout_resource else {},
         )
         .training(
             preset=args.preset,
@@ -287,6 +294,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 f"resumed from {ckpt} at {algo._env_steps} env steps, iteration {algo.iteration}",
                 file=sys.stderr,
             )
+        _record_placement(algo, out, ray)
         last_steps, last_t = algo._env_steps, time.perf_counter()
         while algo._env_steps < args.stop_env_steps:
             result = algo.train()
@@ -320,6 +328,52 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"checkpoint {ckpt}, results {out / 'results.parquet'}"
     )
     return 0
+
+
+def _runner_location(runner: Any) -> dict[str, Any]:
+    import socket
+
+    import ray
+
+    return {
+        "worker_index": int(runner.worker_index),
+        "node_id": ray.get_runtime_context().get_node_id(),
+        "node_ip": ray.util.get_node_ip_address(),
+        "hostname": socket.gethostname(),
+        "pid": os.getpid(),
+    }
+
+
+def _record_placement(algo: Any, out: Path, ray: Any) -> None:
+    """Where the env runners and the learner run: printed, and appended to ``placement.json``."""
+    from wmrmoe_ray.eval.outputs import write_json
+
+    runners = algo.env_runner_group.foreach_env_runner(_runner_location, local_env_runner=False) or []
+    entry = {
+        "started_at_env_steps": int(algo._env_steps),
+        "learner": {
+            "node_id": ray.get_runtime_context().get_node_id(),
+            "node_ip": ray.util.get_node_ip_address(),
+        },
+        "env_runners": sorted(runners, key=lambda r: r["worker_index"]),
+        "cluster_nodes": sum(1 for n in ray.nodes() if n.get("Alive")),
+    }
+    path = out / "placement.json"
+    history = []
+    if path.exists():
+        try:
+            history = json.loads(path.read_text())
+        except ValueError:
+            history = []
+    write_json(path, [*history, entry])
+    nodes = sorted({r["node_id"][:8] for r in runners})
+    print(
+        f"{len(runners)} env runner(s) on {len(nodes)} of {entry['cluster_nodes']} node(s): "
+        + ", ".join(
+            f"#{r['worker_index']} {r['node_ip']} ({r['node_id'][:8]})" for r in entry["env_runners"]
+        ),
+        file=sys.stderr,
+    )
 
 
 def _write_results(out: Path, rows: list[dict[str, float]], pa: Any, pq: Any) -> None:

@@ -1,0 +1,92 @@
+"""Learning curves from results.parquet and the comparison table of evaluations."""
+
+import json
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from tests.test_summary import records
+from wmrmoe_ray.report.curves import (
+    ReportError,
+    compare_main,
+    compare_rows,
+    curves_main,
+    learning_curve,
+)
+
+
+def results_columns():
+    # 6 iterations of 100 env steps; episodes is RLlib's lifetime count
+    return {
+        "env_steps": np.array([100, 200, 300, 400, 500, 600], float),
+        "episodes": np.array([1, 1, 4, 4, 5, 7], float),
+        "SR": np.array([0.0, np.nan, 100.0, np.nan, 0.0, 50.0]),
+        "AER": np.array([10.0, np.nan, 40.0, np.nan, 5.0, 20.0]),
+        "AEC": np.array([1.0, np.nan, 2.0, np.nan, 3.0, 4.0]),
+        "planned_frac": np.array([0.0, np.nan, 0.0, np.nan, 1.0, 1.0]),
+    }
+
+
+def test_bins_weight_each_iteration_by_its_finished_episodes():
+    rows = learning_curve(results_columns(), bin_steps=300)
+    assert [(r["env_steps_from"], r["env_steps_to"]) for r in rows] == [(0, 300), (300, 600)]
+    first, second = rows
+    assert first["episodes"] == 4  # 1 + 0 + 3
+    assert first["SR"] == pytest.approx((0.0 * 1 + 100.0 * 3) / 4)
+    assert first["AER"] == pytest.approx((10.0 * 1 + 40.0 * 3) / 4)
+    assert second["episodes"] == 3  # 0 + 1 + 2
+    assert second["AEC"] == pytest.approx((3.0 * 1 + 4.0 * 2) / 3)
+    assert second["planned"] == pytest.approx(1.0) and first["planned"] == pytest.approx(0.0)
+
+
+def test_a_bin_without_finished_episodes_is_nan_not_zero():
+    cols = results_columns()
+    rows = learning_curve(cols, bin_steps=100)
+    assert rows[1]["episodes"] == 0 and math.isnan(rows[1]["SR"])
+
+
+def test_bad_input_is_named(tmp_path, capsys):
+    with pytest.raises(ReportError, match="bin-steps"):
+        learning_curve(results_columns(), 0)
+    cols = results_columns()
+    del cols["AEC"]
+    with pytest.raises(ReportError, match="AEC"):
+        learning_curve(cols, 100)
+    assert curves_main([str(tmp_path)]) == 2
+    assert "not found" in capsys.readouterr().err
+    (tmp_path / "results.parquet").write_text("not parquet")
+    assert curves_main([str(tmp_path)]) == 2
+    assert "not a readable Parquet" in capsys.readouterr().err
+
+
+def test_curves_command_writes_its_table_and_plot(tmp_path):
+    pq.write_table(pa.table(results_columns()), tmp_path / "results.parquet")
+    assert curves_main([str(tmp_path), "--bin-steps", "300", "--plot", str(tmp_path / "c.png")]) == 0
+    text = (tmp_path / "curves.md").read_text()
+    assert "| 0-300 | 4 | 75.0 | 32.5 | 1.75 | 0.00 |" in text
+    assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def write_eval(d, policy, seed_bank=0):
+    d.mkdir()
+    recs = [{**r, "policy": policy} for r in records()]
+    pq.write_table(pa.Table.from_pylist(recs), d / "episodes.parquet")
+    (d / "run.json").write_text(
+        json.dumps({"seed_bank": seed_bank, "seeds": [0, 4], "episodes_per_density": 5})
+    )
+
+
+def test_compare_puts_evaluations_in_one_table_and_refuses_other_seeds(tmp_path):
+    write_eval(tmp_path / "a", "wmrmoe")
+    write_eval(tmp_path / "b", "idm-mobil")
+    rows, _ = compare_rows([tmp_path / "a", tmp_path / "b"])
+    assert [n for n, _ in rows] == ["wmrmoe", "idm-mobil"]
+    assert rows[0][1]["high"]["SR"]["mean"] == pytest.approx(80.0)
+    assert compare_main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "t.md")]) == 0
+    assert "| idm-mobil | 100.0 ± 0.0 |" in (tmp_path / "t.md").read_text()
+    write_eval(tmp_path / "c", "idm-mobil", seed_bank=1)
+    with pytest.raises(ReportError, match="same seed bank"):
+        compare_rows([tmp_path / "a", tmp_path / "c"])

@@ -1,0 +1,157 @@
+"""Why does a trained checkpoint crash? Its planner's predicted cost against what followed.
+
+``python -m wmrmoe_ray.offline.crash_audit --policy RUN_OR_CHECKPOINT [--density medium]
+[--episodes 20] [--seed-bank 0] [--json FILE]``
+
+Runs the checkpoint's planner (the same :class:`~wmrmoe_ray.core.agent.Agent` step as
+``wmrmoe eval``, evaluation seeds of the given bank) and records, at every step, the predicted
+H-step cost of the executed plan (``plan_cost``, what the constraint ``C <= d_H`` judges), whether
+the plan was feasible, the router weights, and the realised cost of the next H steps
+(``gamma_c``-discounted, up to the episode's end). Steps are grouped into *pre-crash* (within H
+steps before a collision) and *other*; the report gives, per group, the mean predicted and
+realised H-step cost, the share of steps whose plan was judged feasible, and the mean router
+weights. A world model that sees collisions coming predicts a high cost on pre-crash steps; a
+planner that crashes on plans it judged feasible is misled by the model, not by the constraint.
+No Ray; one process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict[str, Any]:
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+    from wmrmoe_ray.eval.checkpoint_policy import build_agent, resolve_checkpoint_dir
+    from wmrmoe_ray.eval.seeds import eval_seeds
+    from wmrmoe_ray.rllib.policy_file import load_policy_payload
+
+    payload = load_policy_payload(resolve_checkpoint_dir(policy_path))
+    agent, cfg, lam = build_agent(payload)
+    env_cfg = CMDPConfig.from_dict({**payload.get("env_config", {}), "density": density})
+    env = HighwayCMDPEnv(env_cfg)
+    H, gamma_c, d_h = cfg.planner.horizon, cfg.planner.gamma_c, cfg.planner.cost_budget
+    steps: list[dict[str, Any]] = []
+    episodes_out = []
+    for seed in eval_seeds(episodes, seed_bank):
+        obs, _ = env.reset(seed=seed)
+        gen = torch.Generator().manual_seed(seed)
+        state = agent.initial_state(1)
+        first = True
+        ep: list[dict[str, Any]] = []
+        done = False
+        crashed = False
+        while not done:
+            action, state, trace = agent.step(
+                state,
+                torch.as_tensor(obs, dtype=torch.float32)[None],
+                torch.tensor([first]),
+                lagrange_lambda=lam,
+                generator=gen,
+                mode="plan",
+            )
+            first = False
+            obs, _, term, trunc, info = env.step(action[0].numpy().astype(np.float64))
+            ep.append(
+                {
+                    "plan_cost": float(trace["plan_cost"][0]),
+                    "feasible": float(trace["plan_cost"][0]) <= d_h,
+                    "feasible_frac": float(trace["feasible_frac"][0]),
+                    "w": [float(x) for x in trace["router_weights"][0]],
+                    "cost": float(info["cost"]),
+                    "crashed": bool(info["crashed"]),
+                }
+            )
+            crashed |= bool(info["crashed"])
+            done = bool(term or trunc)
+        costs = np.array([s["cost"] for s in ep])
+        T = len(ep)
+        crash_t = next((t for t, s in enumerate(ep) if s["crashed"]), None)
+        for t, s in enumerate(ep):
+            window = costs[t : t + H]  # the step's own cost comes after its action
+            s["realised"] = float(np.sum(window * gamma_c ** np.arange(len(window))))
+            s["group"] = "pre-crash" if crash_t is not None and crash_t - H < t <= crash_t else "other"
+        steps += ep
+        episodes_out.append({"seed": seed, "steps": T, "crashed": crashed, "crash_step": crash_t})
+    groups: dict[str, Any] = {}
+    for g in ("pre-crash", "other"):
+        sel = [s for s in steps if s["group"] == g]
+        if not sel:
+            continue
+        groups[g] = {
+            "steps": len(sel),
+            "predicted_cost": float(np.mean([s["plan_cost"] for s in sel])),
+            "realised_cost": float(np.mean([s["realised"] for s in sel])),
+            "plan_judged_feasible": float(np.mean([s["feasible"] for s in sel])),
+            "candidates_feasible": float(np.mean([s["feasible_frac"] for s in sel])),
+            "w_rl_memory_rule": [float(x) for x in np.mean([s["w"] for s in sel], axis=0)],
+        }
+    return {
+        "policy": policy_path,
+        "density": density,
+        "episodes": len(episodes_out),
+        "crashes": sum(e["crashed"] for e in episodes_out),
+        "horizon": H,
+        "gamma_c": gamma_c,
+        "cost_budget": d_h,
+        "lagrange_lambda": lam,
+        "groups": groups,
+        "per_episode": episodes_out,
+    }
+
+
+def render(r: dict[str, Any]) -> str:
+    lines = [
+        f"{r['policy']} at {r['density']} density: {r['crashes']} collisions in {r['episodes']} episodes; "
+        f"H = {r['horizon']}, d_H = {r['cost_budget']}, lambda = {r['lagrange_lambda']:.2f}",
+        "| steps | n | predicted H-step cost | realised H-step cost | plan judged feasible | "
+        "candidates feasible | w rl / memory / rule |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g, s in r["groups"].items():
+        w = " / ".join(f"{x:.2f}" for x in s["w_rl_memory_rule"])
+        lines.append(
+            f"| {g} | {s['steps']} | {s['predicted_cost']:.2f} | {s['realised_cost']:.2f} | "
+            f"{100 * s['plan_judged_feasible']:.0f} % | {100 * s['candidates_feasible']:.0f} % | {w} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m wmrmoe_ray.offline.crash_audit", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--policy", required=True, help="a `wmrmoe train` run directory or checkpoint")
+    p.add_argument("--density", default="medium")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed-bank", type=int, default=0)
+    p.add_argument("--json", help="write the full report here")
+    a = p.parse_args(argv)
+    if a.episodes < 1:
+        p.error("--episodes must be >= 1")
+    from wmrmoe_ray.eval.checkpoint_policy import _is_checkpoint
+
+    if not _is_checkpoint(a.policy):
+        p.error(
+            f"--policy {a.policy}: no wmrmoe_policy.pt there or in its checkpoint/; "
+            "give a `wmrmoe train --out` directory."
+        )
+    torch.set_num_threads(1)
+    r = audit(a.policy, a.density, a.episodes, a.seed_bank)
+    if a.json:
+        Path(a.json).write_text(json.dumps(r, indent=1))
+    print(render(r), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

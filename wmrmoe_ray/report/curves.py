@@ -1,0 +1,233 @@
+"""Learning curves from a training run's ``results.parquet``, and one table of several evaluations.
+
+``wmrmoe report curves RUN_DIR [--bin-steps N] [--plot FILE]``: SR, AER and AEC of the training
+episodes against env steps, in bins of ``N`` env steps. Each iteration row of ``results.parquet``
+holds the means over the episodes that *finished in that iteration* (``episodes`` is RLlib's
+lifetime count, so an iteration's episode count is its difference to the row before); a bin
+averages its iterations weighted by those counts. ``planned`` is the mean over the bin's episodes
+of the share of their steps that the planner acted (the rest are the prefill policy's), so the
+phases are visible in the table.
+Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table.
+
+``wmrmoe report compare EVAL_DIR... [--out FILE]``: one table, the paper's layout, of several
+``wmrmoe eval`` outputs, each recomputed from its ``episodes.parquet`` (same harness, same seeds:
+``run.json`` is checked so that every row ran the same seed bank and episode count).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CURVE_METRICS = ("SR", "AER", "AEC")
+
+
+class ReportError(ValueError):
+    pass
+
+
+def _read_parquet(path: Path) -> dict[str, np.ndarray]:
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise ReportError(f"{path}: not found; give the --out directory of a `wmrmoe train` run.")
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:  # pyarrow raises several types for a damaged file
+        raise ReportError(f"{path}: not a readable Parquet file ({exc}).") from exc
+    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+
+
+def learning_curve(cols: dict[str, np.ndarray], bin_steps: int) -> list[dict[str, float]]:
+    """Episode-weighted means of SR / AER / AEC per bin of ``bin_steps`` env steps."""
+    if bin_steps < 1:
+        raise ReportError(f"--bin-steps must be >= 1 (got {bin_steps}).")
+    for name in ("env_steps", "episodes", *CURVE_METRICS):
+        if name not in cols:
+            raise ReportError(f"results.parquet has no column {name!r}; was it written by `wmrmoe train`?")
+    steps = cols["env_steps"].astype(float)
+    lifetime = np.nan_to_num(cols["episodes"].astype(float), nan=0.0)
+    lifetime = np.maximum.accumulate(lifetime)
+    n_ep = np.diff(lifetime, prepend=0.0)
+    rows: list[dict[str, float]] = []
+    if len(steps) == 0:
+        return rows
+    edges = np.arange(0, float(np.nanmax(steps)) + bin_steps, bin_steps)
+    bins = np.clip(np.ceil(steps / bin_steps) - 1, 0, None).astype(int)
+    for b in range(len(edges) - 1):
+        sel = bins == b
+        if not sel.any():
+            continue
+        row: dict[str, float] = {
+            "env_steps_from": float(edges[b]),
+            "env_steps_to": float(min(edges[b + 1], float(np.nanmax(steps[sel])))),
+            "episodes": float(n_ep[sel].sum()),
+        }
+        for m in (*CURVE_METRICS, "planned_frac"):
+            if m not in cols:
+                continue
+            v = cols[m][sel].astype(float)
+            w = n_ep[sel]
+            ok = ~np.isnan(v) & (w > 0)
+            key = "planned" if m == "planned_frac" else m
+            row[key] = float(np.sum(v[ok] * w[ok]) / np.sum(w[ok])) if ok.any() else math.nan
+        rows.append(row)
+    return rows
+
+
+def curve_markdown(rows: Sequence[dict[str, float]]) -> str:
+    has_planned = any("planned" in r for r in rows)
+    head = "| env steps | episodes | SR (%) | AER | AEC |" + (" planned |" if has_planned else "")
+    sep = "|---|---|---|---|---|" + ("---|" if has_planned else "")
+    out = [head, sep]
+
+    def f(x: float, nd: int = 1) -> str:
+        return "-" if x is None or math.isnan(x) else f"{x:.{nd}f}"
+
+    for r in rows:
+        line = (
+            f"| {int(r['env_steps_from'])}-{int(r['env_steps_to'])} | {int(r['episodes'])} | "
+            f"{f(r['SR'])} | {f(r['AER'])} | {f(r['AEC'], 2)} |"
+        )
+        if has_planned:
+            line += f" {f(r.get('planned', math.nan), 2)} |"
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def plot_curve(rows: Sequence[dict[str, float]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [0.5 * (r["env_steps_from"] + r["env_steps_to"]) for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, m, label in zip(axes, CURVE_METRICS, ("SR (%)", "AER", "AEC"), strict=True):
+        ax.plot(x, [r[m] for r in rows], marker="o", ms=3)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        starts = [r["env_steps_from"] for r in rows if r.get("planned", 0.0) > 0.5]
+        if starts:
+            ax.axvline(starts[0], color="grey", ls="--", lw=1, label="bins where the planner acts")
+    if any(ax.get_legend_handles_labels()[0] for ax in axes[:1]):
+        axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _curves_main(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="wmrmoe report curves", description=__doc__.split("\n\n")[1])
+    p.add_argument("run", help="the --out directory of `wmrmoe train`")
+    p.add_argument("--bin-steps", type=int, default=5000, help="env steps per bin (default 5000)")
+    p.add_argument("--plot", help="also write a PNG of the three curves here")
+    a = p.parse_args(argv)
+    run = Path(a.run)
+    rows = learning_curve(_read_parquet(run / "results.parquet"), a.bin_steps)
+    if not rows:
+        raise ReportError(f"{run}/results.parquet has no iterations yet.")
+    md = curve_markdown(rows)
+    (run / "curves.md").write_text(f"# Learning curve: {run}\n\n{md}")
+    if a.plot:
+        plot_curve(rows, Path(a.plot), f"WM-RMoE training episodes ({run})")
+    print(md, end="")
+    return 0
+
+
+def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, Any]]], dict[str, Any]]:
+    from wmrmoe_ray.report.summary import summarise
+
+    out = []
+    ref: dict[str, Any] | None = None
+    for d in eval_dirs:
+        cols = _read_parquet(d / "episodes.parquet")
+        n = len(next(iter(cols.values())))
+        records = [{k: v[i] for k, v in cols.items()} for i in range(n)]
+        policies = sorted({str(r["policy"]) for r in records})
+        run_json = d / "run.json"
+        meta = json.loads(run_json.read_text()) if run_json.is_file() else {}
+        key = {
+            "seed_bank": meta.get("seed_bank"),
+            "seeds": meta.get("seeds"),
+            "episodes_per_density": meta.get("episodes_per_density"),
+        }
+        if ref is None:
+            ref = key
+        elif key != ref:
+            raise ReportError(
+                f"{d}: ran {key}, but {eval_dirs[0]} ran {ref}; compare evaluations of the same "
+                "seed bank and episode count."
+            )
+        out.append((" / ".join(policies), summarise(records)))
+    names = [n for n, _ in out]
+    if len(set(names)) < len(names):  # the same policy twice: tell the rows apart by directory
+        out = [(f"{n} ({d.name})", s) for (n, s), d in zip(out, eval_dirs, strict=True)]
+    return out, ref or {}
+
+
+def compare_markdown(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    levels: list[str] = []
+    for _, s in rows:
+        levels += [lv for lv in s if lv not in levels]
+    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
+    lines = [head, "|---|" + "---|" * (3 * len(levels))]
+    for name, s in rows:
+        cells = []
+        for lv in levels:
+            for m in ("SR", "AER", "AEC"):
+                cells.append(f"{s[lv][m]['mean']:.1f} ± {s[lv][m]['std']:.1f}" if lv in s else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "| Algorithm | Density | Episodes | AS (m/s) | ATD (m) | crashes | departures |"]
+    lines.append("|---|---|---|---|---|---|---|")
+    for name, s in rows:
+        for lv in levels:
+            if lv in s:
+                e = s[lv]
+                lines.append(
+                    f"| {name} | {lv} | {e['episodes']} | {e['AS']['mean']:.1f} ± {e['AS']['std']:.1f} | "
+                    f"{e['ATD']['mean']:.1f} ± {e['ATD']['std']:.1f} | {e['crashes']} | {e['departures']} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def _compare_main(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="wmrmoe report compare", description=__doc__.split("\n\n")[2])
+    p.add_argument("evals", nargs="+", help="`wmrmoe eval --out` directories")
+    p.add_argument("--out", help="also write the table to this file")
+    a = p.parse_args(argv)
+    rows, _ = compare_rows([Path(d) for d in a.evals])
+    md = compare_markdown(rows)
+    if a.out:
+        Path(a.out).write_text(md)
+    print(md, end="")
+    return 0
+
+
+def _run(name: str, func: Any, argv: Sequence[str] | None) -> int:
+    try:
+        return func(list(sys.argv[1:] if argv is None else argv))
+    except ReportError as exc:
+        print(f"wmrmoe report {name}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def curves_main(argv: Sequence[str] | None = None) -> int:
+    return _run("curves", _curves_main, argv)
+
+
+def compare_main(argv: Sequence[str] | None = None) -> int:
+    return _run("compare", _compare_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(curves_main())
