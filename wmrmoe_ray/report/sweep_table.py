@@ -144,7 +144,8 @@ def sweep_markdown(
         lines += ["", "| Criterion | Cell | Value | Holds |", "|---|---|---|---|"]
         for c in criteria:
             value = "—" if c["value"] is None else f"{c['value']:.2f}"
-            lines.append(f"| {c['criterion']} | {c['cell']} | {value} | {c['holds']} |")
+            holds = {True: "yes", False: "no", None: "not measured (cell or density not in this run)"}
+            lines.append(f"| {c['criterion']} | {c['cell']} | {value} | {holds[c['holds']]} |")
     if best is not None:
         lines += [
             "",
