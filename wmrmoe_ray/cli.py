@@ -49,18 +49,21 @@ def parse_assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
     return out
 
 
-def load_config_file(path: str | None) -> dict[str, Any]:
+def load_config_file(
+    path: str | None, flag: str = "--config", what: str = "env config keys"
+) -> dict[str, Any]:
+    """The mapping in the YAML file ``path`` (``{}`` for none); errors name ``flag``."""
     if not path:
         return {}
     if not os.path.exists(path):
-        raise UsageError(f"--config {path!r} does not exist.")
+        raise UsageError(f"{flag} {path!r} does not exist.")
     try:
         with open(path) as fh:
             data = yaml.safe_load(fh) or {}
     except yaml.YAMLError as exc:
-        raise UsageError(f"--config {path!r} is not valid YAML: {exc}") from None
+        raise UsageError(f"{flag} {path!r} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
-        raise UsageError(f"--config {path!r} must hold a mapping of env config keys.")
+        raise UsageError(f"{flag} {path!r} must hold a mapping of {what}.")
     return data
 
 

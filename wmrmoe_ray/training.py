@@ -117,7 +117,10 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: give at least 1.")
     if not 0.0 <= args.gpus_per_env_runner <= 1.0:
         raise UsageError(f"--gpus-per-env-runner {args.gpus_per_env_runner}: give a fraction in [0, 1].")
-    overrides = deep_merge(load_config_file(args.method_config), parse_assignments(args.method_set, "--set"))
+    overrides = deep_merge(
+        load_config_file(args.method_config, "--method-config", "method overrides"),
+        parse_assignments(args.method_set, "--set"),
+    )
     if args.seed is not None:
         try:
             check_training_seed(args.seed)
@@ -245,11 +248,8 @@ def save_checkpoint(algo: Any, ckpt: Path) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     from wmrmoe_ray.cluster import init_ray
-    from wmrmoe_ray.eval.outputs import write_json
+    from wmrmoe_ray.eval.outputs import read_parquet_records, write_json, write_parquet
 
     plan = prepare_train(args)
     method, env_cfg, out, ckpt = plan["method"], plan["env_cfg"], plan["out"], plan["ckpt"]
@@ -262,7 +262,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, float]] = []
     if args.resume and (out / "results.parquet").exists():
-        rows = pq.read_table(out / "results.parquet").to_pylist()
+        rows = read_parquet_records(out / "results.parquet")
     if not args.resume:
         write_json(
             out / "config.json",
@@ -307,13 +307,13 @@ def cmd_train(args: argparse.Namespace) -> int:
                 print(_progress(row, args.stop_env_steps), file=sys.stderr, flush=True)
             if algo.iteration % args.checkpoint_every == 0:
                 save_checkpoint(algo, ckpt)
-                _write_results(out, rows, pa, pq)
+                write_parquet(out / "results.parquet", rows)
         save_checkpoint(algo, ckpt)
-        _write_results(out, rows, pa, pq)
+        write_parquet(out / "results.parquet", rows)
     except KeyboardInterrupt:
         if algo is not None:
             save_checkpoint(algo, ckpt)
-            _write_results(out, rows, pa, pq)
+            write_parquet(out / "results.parquet", rows)
             print(
                 f"interrupted; checkpoint and results saved in {out} (continue with --resume)",
                 file=sys.stderr,
@@ -344,18 +344,24 @@ def _runner_location(runner: Any) -> dict[str, Any]:
     }
 
 
+def runner_locations(algo: Any) -> list[dict[str, Any]]:
+    """Worker index, node id and IP, hostname and pid of each remote env runner, by index."""
+    found = algo.env_runner_group.foreach_env_runner(_runner_location, local_env_runner=False) or []
+    return sorted(found, key=lambda r: r["worker_index"])
+
+
 def _record_placement(algo: Any, out: Path, ray: Any) -> None:
     """Where the env runners and the learner run: printed, and appended to ``placement.json``."""
     from wmrmoe_ray.eval.outputs import write_json
 
-    runners = algo.env_runner_group.foreach_env_runner(_runner_location, local_env_runner=False) or []
+    runners = runner_locations(algo)
     entry = {
         "started_at_env_steps": int(algo._env_steps),
         "learner": {
             "node_id": ray.get_runtime_context().get_node_id(),
             "node_ip": ray.util.get_node_ip_address(),
         },
-        "env_runners": sorted(runners, key=lambda r: r["worker_index"]),
+        "env_runners": runners,
         "cluster_nodes": sum(1 for n in ray.nodes() if n.get("Alive")),
     }
     path = out / "placement.json"
@@ -374,12 +380,6 @@ def _record_placement(algo: Any, out: Path, ray: Any) -> None:
         ),
         file=sys.stderr,
     )
-
-
-def _write_results(out: Path, rows: list[dict[str, float]], pa: Any, pq: Any) -> None:
-    tmp = out / ".results.parquet.tmp"
-    pq.write_table(pa.Table.from_pylist(rows), tmp)
-    os.replace(tmp, out / "results.parquet")
 
 
 def _progress(row: dict[str, float], stop: int) -> str:

@@ -43,6 +43,8 @@ class CheckpointPolicy:
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.agent, self.cfg, self.lagrange_lambda = build_agent(payload)
+        self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
+        self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
         seed = int(options.pop("seed", 0)) if options else 0
         if options:
             raise ValueError(f"checkpoint policies take only the option 'seed', got {sorted(options)}")
@@ -70,6 +72,7 @@ class CheckpointPolicy:
             mode="plan",
         )
         self._first = False
+        self.last_trace = trace
         self._n += 1
         w = trace["router_weights"][0]
         for k, name in enumerate(("rl", "memory", "rule")):

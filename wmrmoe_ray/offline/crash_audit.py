@@ -31,36 +31,25 @@ import torch
 def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict[str, Any]:
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
-    from wmrmoe_ray.eval.checkpoint_policy import build_agent, resolve_checkpoint_dir
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
     from wmrmoe_ray.eval.seeds import eval_seeds
-    from wmrmoe_ray.rllib.policy_file import load_policy_payload
 
-    payload = load_policy_payload(resolve_checkpoint_dir(policy_path))
-    agent, cfg, lam = build_agent(payload)
-    env_cfg = CMDPConfig.from_dict({**payload.get("env_config", {}), "density": density})
+    policy = CheckpointPolicy(policy_path, CMDPConfig(), {})  # the policy does not read env_cfg
+    env_cfg = CMDPConfig.from_dict({**policy.env_config, "density": density})
+    cfg, lam = policy.cfg, policy.lagrange_lambda
     env = HighwayCMDPEnv(env_cfg)
     H, gamma_c, d_h = cfg.planner.horizon, cfg.planner.gamma_c, cfg.planner.cost_budget
     steps: list[dict[str, Any]] = []
     episodes_out = []
     for seed in eval_seeds(episodes, seed_bank):
-        obs, _ = env.reset(seed=seed)
-        gen = torch.Generator().manual_seed(seed)
-        state = agent.initial_state(1)
-        first = True
+        obs, info = env.reset(seed=seed)
+        policy.reset(seed=seed, info=info)
         ep: list[dict[str, Any]] = []
         done = False
         crashed = False
         while not done:
-            action, state, trace = agent.step(
-                state,
-                torch.as_tensor(obs, dtype=torch.float32)[None],
-                torch.tensor([first]),
-                lagrange_lambda=lam,
-                generator=gen,
-                mode="plan",
-            )
-            first = False
-            obs, _, term, trunc, info = env.step(action[0].numpy().astype(np.float64))
+            obs, _, term, trunc, info = env.step(policy.act(obs))
+            trace = policy.last_trace
             ep.append(
                 {
                     "plan_cost": float(trace["plan_cost"][0]),

@@ -145,14 +145,19 @@ def _curves_main(argv: Sequence[str]) -> int:
 
 
 def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, Any]]], dict[str, Any]]:
+    from wmrmoe_ray.eval.outputs import read_parquet_records
     from wmrmoe_ray.report.summary import summarise
 
     out = []
     ref: dict[str, Any] | None = None
     for d in eval_dirs:
-        cols = _read_parquet(d / "episodes.parquet")
-        n = len(next(iter(cols.values())))
-        records = [{k: v[i] for k, v in cols.items()} for i in range(n)]
+        path = d / "episodes.parquet"
+        if not path.is_file():
+            raise ReportError(f"{path}: not found; give the --out directory of a `wmrmoe eval` run.")
+        try:
+            records = read_parquet_records(path)
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            raise ReportError(f"{path}: not a readable Parquet file ({exc}).") from exc
         policies = sorted({str(r["policy"]) for r in records})
         run_json = d / "run.json"
         meta = json.loads(run_json.read_text()) if run_json.is_file() else {}
@@ -176,27 +181,20 @@ def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, A
 
 
 def compare_markdown(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
-    levels: list[str] = []
-    for _, s in rows:
-        levels += [lv for lv in s if lv not in levels]
-    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
-    lines = [head, "|---|" + "---|" * (3 * len(levels))]
-    for name, s in rows:
-        cells = []
-        for lv in levels:
-            for m in ("SR", "AER", "AEC"):
-                cells.append(f"{s[lv][m]['mean']:.1f} ± {s[lv][m]['std']:.1f}" if lv in s else "-")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "| Algorithm | Density | Episodes | AS (m/s) | ATD (m) | crashes | departures |"]
+    from wmrmoe_ray.report.summary import paper_table
+
+    lines = [
+        paper_table(rows),
+        "",
+        "| Algorithm | Density | Episodes | AS (m/s) | ATD (m) | crashes | departures |",
+    ]
     lines.append("|---|---|---|---|---|---|---|")
     for name, s in rows:
-        for lv in levels:
-            if lv in s:
-                e = s[lv]
-                lines.append(
-                    f"| {name} | {lv} | {e['episodes']} | {e['AS']['mean']:.1f} ± {e['AS']['std']:.1f} | "
-                    f"{e['ATD']['mean']:.1f} ± {e['ATD']['std']:.1f} | {e['crashes']} | {e['departures']} |"
-                )
+        for lv, e in s.items():
+            lines.append(
+                f"| {name} | {lv} | {e['episodes']} | {e['AS']['mean']:.1f} ± {e['AS']['std']:.1f} | "
+                f"{e['ATD']['mean']:.1f} ± {e['ATD']['std']:.1f} | {e['crashes']} | {e['departures']} |"
+            )
     return "\n".join(lines) + "\n"
 
 

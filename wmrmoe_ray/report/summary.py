@@ -8,7 +8,7 @@ longitudinal distance travelled [m]. Each is reported as mean and standard devia
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -53,16 +53,28 @@ def summarise(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def paper_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+    """The paper's Table (density comparison) layout: one row per ``(algorithm, summary)``; a
+    density that an algorithm was not evaluated at shows ``-``."""
+    levels: list[str] = []
+    for _, summary in rows:
+        levels += [lv for lv in summary if lv not in levels]
+    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
+    lines = [head, "|---|" + "---|" * (3 * len(levels))]
+    for name, summary in rows:
+        cells = []
+        for lv in levels:
+            for m in ("SR", "AER", "AEC"):
+                s = summary.get(lv)
+                cells.append(f"{s[m]['mean']:.1f} ± {s[m]['std']:.1f}" if s is not None else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown_table(summary: Mapping[str, Any], policy: str) -> str:
     """The paper's Table (density comparison) layout, plus a long per-density table."""
     levels = list(summary)
-    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
-    sep = "|---|" + "---|" * (3 * len(levels))
-    cells = []
-    for lv in levels:
-        s = summary[lv]
-        cells += [f"{s[m]['mean']:.1f} ± {s[m]['std']:.1f}" for m in ("SR", "AER", "AEC")]
-    wide = "\n".join([head, sep, f"| {policy} | " + " | ".join(cells) + " |"])
+    wide = paper_table([(policy, summary)])
     long_rows = [
         "| Density | Episodes | SR (%) | AER | AEC | AS (m/s) | ATD (m) | measured density "
         "(veh/km/lane) | / rho0 |",

@@ -46,7 +46,7 @@ def train_trial(config: dict[str, Any]) -> None:
     import ray
     import torch
 
-    from wmrmoe_ray.training import result_row
+    from wmrmoe_ray.training import result_row, runner_locations
     from wmrmoe_ray.tune.spec import SweepSpec
 
     torch.set_num_threads(1)
@@ -61,12 +61,7 @@ def train_trial(config: dict[str, Any]) -> None:
             with ckpt.as_directory() as path:
                 algo.restore_from_path(path)
         runner_nodes = sorted(
-            set(
-                algo.env_runner_group.foreach_env_runner(
-                    lambda r: ray.get_runtime_context().get_node_id(), local_env_runner=False
-                )
-                or [ray.get_runtime_context().get_node_id()]
-            )
+            {r["node_id"] for r in runner_locations(algo)} or {ray.get_runtime_context().get_node_id()}
         )
         t0 = time.perf_counter()
         stop = spec.budget.stop_env_steps
