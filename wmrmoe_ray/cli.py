@@ -28,13 +28,15 @@ class UsageError(ValueError):
 
 
 # -- shared parsing helpers -------------------------------------------------------------------
-def parse_assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
+def parse_assignments(
+    items: Sequence[str] | None, what: str, example: str = "vehicles_count=20"
+) -> dict[str, Any]:
     """``["a=1", "reward.w_c=0.5"]`` -> nested dict with YAML-typed values."""
     out: dict[str, Any] = {}
     for item in items or []:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. vehicles_count=20).")
+            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. {example}).")
         try:
             value = yaml.safe_load(raw) if raw != "" else ""
         except yaml.YAMLError as exc:

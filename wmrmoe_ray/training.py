@@ -119,7 +119,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--gpus-per-env-runner {args.gpus_per_env_runner}: give a fraction in [0, 1].")
     overrides = deep_merge(
         load_config_file(args.method_config, "--method-config", "method overrides"),
-        parse_assignments(args.method_set, "--set"),
+        parse_assignments(args.method_set, "--set", "planner.horizon=15"),
     )
     if args.seed is not None:
         try:

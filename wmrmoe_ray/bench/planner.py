@@ -30,27 +30,13 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from torch.utils.flop_counter import FlopCounterMode
 
+from wmrmoe_ray.cli import UsageError, parse_assignments
 from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
 from wmrmoe_ray.core.planner import PlanResult, plan
 from wmrmoe_ray.core.strict_config import ConfigError
-
-
-def _overrides(items: Sequence[str] | None) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r} must look like KEY=VALUE (e.g. planner.candidates=128).")
-        node = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = yaml.safe_load(raw)
-    return out
 
 
 def scene(batch: int) -> torch.Tensor:
@@ -162,8 +148,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.batch < 1 or args.threads < 1:
             raise ConfigError("--batch and --threads must be >= 1.")
-        cfg = MethodConfig.from_preset(args.preset, _overrides(args.overrides))
-    except ConfigError as exc:
+        cfg = MethodConfig.from_preset(
+            args.preset, parse_assignments(args.overrides, "--set", "planner.candidates=128")
+        )
+    except (ConfigError, UsageError) as exc:
         print(f"wmrmoe bench planner: error: {exc}", file=sys.stderr)
         return 2
     if args.device == "cuda" and not torch.cuda.is_available():

@@ -30,19 +30,16 @@ import math
 import platform
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from wmrmoe_ray.cli import UsageError, parse_assignments
+
 TARGETS = {"spearman": 0.7, "auroc": 0.9}
 MIN_TRAIN_STEPS = 20_000
 RESULT_FILES = ("results.json", "results.md", "world_model.pt")
-
-
-class UsageError(ValueError):
-    pass
 
 
 # -- arguments ----------------------------------------------------------------------------------
@@ -91,22 +88,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
-    import yaml
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. deter=64).")
-        node = out
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = yaml.safe_load(raw) if raw else ""
-    return out
-
-
 def prepare(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything before any work; returns the resolved configs."""
     from wmrmoe_ray.core.strict_config import from_mapping
@@ -148,8 +129,10 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
         missing = [f for f in ("train.parquet", "heldout.parquet") if not (data / f).exists()]
         if missing:
             raise UsageError(f"--data {data} lacks {', '.join(missing)} (written by an earlier wm-check).")
-    wm_cfg = from_mapping(WorldModelConfig, _assignments(args.wm_set, "--set"))
-    collect_cfg = from_mapping(CollectConfig, _assignments(args.collect_set, "--collect-set"))
+    wm_cfg = from_mapping(WorldModelConfig, parse_assignments(args.wm_set, "--set", "deter=64"))
+    collect_cfg = from_mapping(
+        CollectConfig, parse_assignments(args.collect_set, "--collect-set", "env.density=high")
+    )
     return {"out": out, "data": data, "wm": wm_cfg, "collect": collect_cfg}
 
 
