@@ -73,3 +73,39 @@ def test_state_round_trip_keeps_rows_and_rng():
 def test_bytes_per_step_is_small():
     rb = SequenceReplay(1000, obs_dim=30, action_dim=2, columns={"trace": ((12,), np.float32)})
     assert rb.bytes_per_step < 250
+
+
+def test_cost_prioritised_windows_hold_a_high_cost_row():
+    rb = SequenceReplay(400, obs_dim=3, action_dim=2, seed=3)
+    for i in range(12):  # wraps the ring: 12 x 40 rows into 400
+        ep = episode(40, 100 * i)
+        ep["cost"] = ep["cost"].copy()
+        ep["cost"][-1] = 5.0  # the collision row ends every episode
+        ep["cont"] = ep["cont"].copy()
+        ep["cont"][-1] = 0.0
+        rb.add_episode(ep)
+    n_events = int((rb.data["cost"][: len(rb)] >= 1.0).sum())
+    assert n_events == 10  # one per stored episode: rare among 400 rows
+    hits, hits_uniform, n = 0, 0, 0
+    for _ in range(50):
+        batch = rb.sample(16, 8, cost_fraction=0.25, cost_threshold=1.0)
+        assert batch["is_first"][:, 0].all()
+        has = (batch["cost"] >= 1.0).any(axis=1)
+        hits += int(has[:4].sum())  # round(0.25 * 16) = 4 prioritised windows come first
+        hits_uniform += int(has[4:].sum())
+        n += 1
+        # still consecutive rows or a new episode start
+        steps = np.diff(batch["reward"], axis=1)
+        assert np.all((steps == 1) | batch["is_first"][:, 1:])
+    assert hits == 4 * n  # every prioritised window holds the event
+    assert hits_uniform < 0.5 * 12 * n  # uniform windows hold it about 8 / 40 of the time
+
+
+def test_cost_prioritised_replay_without_events_is_uniform():
+    a = SequenceReplay(100, obs_dim=3, action_dim=2, seed=4)
+    b = SequenceReplay(100, obs_dim=3, action_dim=2, seed=4)
+    for rb in (a, b):
+        rb.add_episode(episode(60, 0))
+    x = a.sample(8, 5)
+    y = b.sample(8, 5, cost_fraction=0.5)
+    assert np.array_equal(x["reward"], y["reward"])

@@ -20,6 +20,7 @@ import yaml
 
 from wmrmoe_ray.cluster import ClusterError
 from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.eval.harness import DEFAULT_BATCH as DEFAULT_EVAL_BATCH
 from wmrmoe_ray.eval.outputs import OutputExistsError
 
 
@@ -115,6 +116,13 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
         help="parallel episode workers, one CPU each (default: CPUs here)",
     )
     p.add_argument(
+        "--batch",
+        type=int,
+        default=DEFAULT_EVAL_BATCH,
+        help="episodes of one density a worker steps together, one batched planning call per step "
+        "(trained checkpoints; rule and random policies run one by one) (default: %(default)s)",
+    )
+    p.add_argument(
         "--address", default=None, help="existing Ray cluster (host:port or auto); default: start a local Ray"
     )
     p.add_argument("--seed", type=int, default=0, help="evaluation seed bank (default: 0)")
@@ -149,6 +157,8 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--episodes {args.episodes}: give at least 1 episode per density.")
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: give at least 1 worker.")
+    if not 1 <= args.batch <= 256:
+        raise UsageError(f"--batch {args.batch}: give 1 (episode by episode) to 256 episodes per group.")
     if not 0 <= args.seed <= MAX_BANK:
         raise UsageError(f"--seed {args.seed}: evaluation seed banks are 0..{MAX_BANK}.")
     densities = [d.strip() for d in str(args.density).split(",") if d.strip()]
@@ -193,7 +203,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     ray = init_ray(args.address, num_cpus=max(args.workers, os.cpu_count() or 1))
     try:
         tasks = make_tasks(configs, args.episodes, args.seed)
-        records = run_tasks(spec, tasks, args.workers, progress=not args.no_progress)
+        records = run_tasks(spec, tasks, args.workers, progress=not args.no_progress, batch=args.batch)
     finally:
         ray.shutdown()
     wall = time.perf_counter() - t0
@@ -207,6 +217,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         "policy": {"name": spec.name, "path": spec.path, "options": spec.options, "label": spec.label},
         "episodes_per_density": args.episodes,
         "workers": args.workers,
+        "batch": args.batch if spec.batches else 1,
         "address": args.address,
         "seed_bank": args.seed,
         "seeds": [seeds[0], seeds[-1]],

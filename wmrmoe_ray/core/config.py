@@ -65,6 +65,10 @@ class TrainingConfig:
     target_every: int = 1  # learner updates per EMA step of the slow critics
     router_start_steps: int = 10_000  # env steps before router distillation (needs planner traces)
     imagine_starts: int = 0  # posterior states the expert imagines from per update (0: all B * T)
+    # cost-prioritised replay (rllib/replay.py): this share of each batch's windows holds a row
+    # whose cost is >= cost_replay_threshold (collisions and departures cost 5)
+    cost_replay_fraction: float = 0.0
+    cost_replay_threshold: float = 1.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -86,6 +90,8 @@ class TrainingConfig:
         check_range("training.target_every", self.target_every, 1)
         check_range("training.router_start_steps", self.router_start_steps, 0)
         check_range("training.imagine_starts", self.imagine_starts, 0)
+        check_range("training.cost_replay_fraction", self.cost_replay_fraction, 0.0, 1.0)
+        check_range("training.cost_replay_threshold", self.cost_replay_threshold, 0.0, lo_open=True)
         check_range("training.seed", self.seed, 0)
         if self.planner_start_steps < self.prefill_steps:
             raise ConfigError(
@@ -241,6 +247,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             # the heaviest final component's mean, not the single best candidate: under a young
             # world model the argmax over 128 noisy return estimates picks outliers
             "execute": "top_component",
+            # d_H: a margin below the cost the young world model under-predicts before crashes
+            # (crash audit in docs/TRAINING.md: 1.48 predicted vs 8.1 realised with d_H = 1.5)
+            "cost_budget": 0.75,
         },
         "router": {"hidden": 32},
         # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
@@ -251,6 +260,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "planner_start_steps": 48_000,
             "router_start_steps": 48_000,
             "imagine_starts": 256,  # a random quarter of the B x T = 1024 posteriors (halves an update)
+            "cost_replay_fraction": 0.25,  # 4 of 16 windows around a collision / departure row
         },
     },
     "paper": {

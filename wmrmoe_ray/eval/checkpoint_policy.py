@@ -37,54 +37,99 @@ def build_agent(payload: dict[str, Any]) -> tuple[Any, Any, float]:
     return Agent(parts, cfg), cfg, lam
 
 
-class CheckpointPolicy:
-    """A trained WM-RMoE checkpoint as a single-env policy (planning at every step)."""
+_STAT_EXPERTS = ("rl", "memory", "rule")
+
+
+class CheckpointBatchPolicy:
+    """A trained WM-RMoE checkpoint acting for a group of episodes: one batched plan per step.
+
+    The group's randomness is one generator seeded by the checkpoint seed and the group's first
+    episode seed, so a group's records depend only on its episodes (not on which worker ran it);
+    a group of one is exactly :class:`CheckpointPolicy`.
+    """
 
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.agent, self.cfg, self.lagrange_lambda = build_agent(payload)
         self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
         self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
-        seed = int(options.pop("seed", 0)) if options else 0
+        options = dict(options or {})
+        seed = int(options.pop("seed", 0))
         if options:
             raise ValueError(f"checkpoint policies take only the option 'seed', got {sorted(options)}")
         self._base_seed = seed
         self._gen = torch.Generator().manual_seed(seed)
         self._state: dict[str, torch.Tensor] = {}
-        self._first = True
-        self._stats: dict[str, float] = {}
-        self._n = 0
+        self._first = torch.ones(0, dtype=torch.bool)
+        self._sums = torch.zeros(0, 5, dtype=torch.float64)  # w_rl, w_memory, w_rule, U_t, feasible
+        self._n = torch.zeros(0, dtype=torch.float64)
 
-    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
-        self._gen = torch.Generator().manual_seed(self._base_seed * 1_000_003 + seed)
-        self._state = self.agent.initial_state(1)
-        self._first = True
-        self._stats = {}
-        self._n = 0
+    def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
+        k = len(seeds)
+        self._gen = torch.Generator().manual_seed(self._base_seed * 1_000_003 + int(seeds[0]))
+        self._state = self.agent.initial_state(k)
+        self._first = torch.ones(k, dtype=torch.bool)
+        self._sums = torch.zeros(k, 5, dtype=torch.float64)
+        self._n = torch.zeros(k, dtype=torch.float64)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        action, self._state, trace = self.agent.step(
-            self._state,
-            torch.as_tensor(obs, dtype=torch.float32)[None],
-            torch.tensor([self._first]),
+    def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
+        k = len(self._first)
+        idx = torch.as_tensor(np.flatnonzero(live), dtype=torch.long)
+        everyone = len(idx) == k
+        state = self._state if everyone else {n: v.index_select(0, idx) for n, v in self._state.items()}
+        action, new_state, trace = self.agent.step(
+            state,
+            torch.as_tensor(np.asarray(obs)[idx.numpy()], dtype=torch.float32),
+            self._first[idx],
             lagrange_lambda=self.lagrange_lambda,
             generator=self._gen,
             mode="plan",
         )
-        self._first = False
+        if everyone:
+            self._state = new_state
+        else:
+            for n, v in new_state.items():
+                self._state[n] = self._state[n].index_copy(0, idx, v)
+        self._first[idx] = False
         self.last_trace = trace
-        self._n += 1
-        w = trace["router_weights"][0]
-        for k, name in enumerate(("rl", "memory", "rule")):
-            self._stats[f"w_{name}"] = self._stats.get(f"w_{name}", 0.0) + float(w[k])
-        self._stats["uncertainty"] = self._stats.get("uncertainty", 0.0) + float(trace["uncertainty"][0])
-        self._stats["feasible_frac"] = self._stats.get("feasible_frac", 0.0) + float(
-            trace["feasible_frac"][0]
-        )
-        return action[0].numpy().astype(np.float64)
+        step = torch.cat(
+            [trace["router_weights"], trace["uncertainty"][:, None], trace["feasible_frac"][:, None]], dim=1
+        ).double()
+        self._sums[idx] += step
+        self._n[idx] += 1.0
+        out = np.zeros((k, action.shape[1]), dtype=np.float64)
+        out[idx.numpy()] = action.numpy().astype(np.float64)
+        return out
+
+    def episode_stats(self, index: int) -> dict[str, float]:
+        mean = (self._sums[index] / max(float(self._n[index]), 1.0)).tolist()
+        names = [f"w_{e}" for e in _STAT_EXPERTS] + ["uncertainty", "feasible_frac"]
+        return dict(zip(names, mean, strict=True)) if self._n[index] > 0 else {}
+
+
+class CheckpointPolicy:
+    """A trained WM-RMoE checkpoint as a single-env policy (planning at every step)."""
+
+    def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
+        self._batch = CheckpointBatchPolicy(path, env_cfg, options)
+        self.agent, self.cfg = self._batch.agent, self._batch.cfg
+        self.lagrange_lambda = self._batch.lagrange_lambda
+        self.env_config = self._batch.env_config
+        self._live = np.ones(1, dtype=bool)
+
+    @property
+    def last_trace(self) -> dict[str, torch.Tensor]:
+        """The planner's trace of the last :meth:`act`."""
+        return self._batch.last_trace
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
+        self._batch.reset(seeds=[seed], infos=[info])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self._batch.act(np.asarray(obs)[None], self._live)[0]
 
     def episode_stats(self) -> dict[str, float]:
-        return {k: v / max(self._n, 1) for k, v in self._stats.items()}
+        return self._batch.episode_stats(0)
 
 
 def resolve_checkpoint_dir(path: str) -> str:
@@ -101,4 +146,4 @@ def _is_checkpoint(path: str) -> bool:
     return os.path.isdir(path) and os.path.isfile(os.path.join(resolve_checkpoint_dir(path), POLICY_FILE))
 
 
-register_checkpoint_loader(_is_checkpoint, CheckpointPolicy)
+register_checkpoint_loader(_is_checkpoint, CheckpointPolicy, CheckpointBatchPolicy)

@@ -1,67 +1,119 @@
-"""Run one evaluation episode and return a plain record (no Ray here)."""
+"""Run evaluation episodes and return plain records (no Ray here).
+
+:func:`run_episode` runs one episode of a single-env policy; :func:`run_episode_group` runs a
+group of episodes in lockstep through a :class:`BatchPolicy` (one batched planning call per step
+for all of the group's live episodes). Both build the same per-episode record.
+"""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from wmrmoe_ray.eval.policies import Policy
+from wmrmoe_ray.eval.policies import BatchPolicy, Policy
 
 
-def run_episode(env: Any, policy: Policy, seed: int) -> dict[str, Any]:
-    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; the per-episode record.
+class EpisodeRecorder:
+    """Accumulates one episode's figures, step by step, into its record.
 
     Metrics (README "Metrics"): return = sum of rewards, cost = sum of costs, success = no
     collision and no road departure, mean_speed = mean forward speed over steps [m/s],
     distance = longitudinal distance travelled [m].
     """
-    t0 = time.perf_counter()
+
+    def __init__(self, seed: int, info: dict[str, Any]) -> None:
+        self.seed, self.info = seed, info
+        self.t0 = time.perf_counter()
+        self.ret = self.cost = self.cost_drf = self.cost_out = self.cost_col = 0.0
+        self.speeds: list[float] = []
+        self.crashed = self.offroad = False
+        self.distance = 0.0
+        self.steps = 0
+        self.wall_s = 0.0
+
+    def add(self, reward: float, step_info: dict[str, Any]) -> None:
+        self.ret += reward
+        self.cost += step_info["cost"]
+        self.cost_drf += step_info["cost_drf"]
+        self.cost_out += step_info["cost_out"]
+        self.cost_col += step_info["cost_col"]
+        self.speeds.append(step_info["speed"])
+        self.crashed |= step_info["crashed"]
+        self.offroad |= step_info["offroad"]
+        self.distance = step_info["distance"]
+        self.steps += 1
+
+    def finish(self) -> None:
+        self.wall_s = time.perf_counter() - self.t0
+
+    def record(self, policy_stats: dict[str, float]) -> dict[str, Any]:
+        info = self.info
+        record: dict[str, Any] = {
+            "seed": self.seed,
+            "return": self.ret,
+            "cost": self.cost,
+            "cost_drf": self.cost_drf,
+            "cost_out": self.cost_out,
+            "cost_col": self.cost_col,
+            "success": not (self.crashed or self.offroad),
+            "crashed": self.crashed,
+            "offroad": self.offroad,
+            "steps": self.steps,
+            "mean_speed": float(np.mean(self.speeds)) if self.speeds else 0.0,
+            "distance": self.distance,
+            "density_level": info["density_level"],
+            "density_factor": info["density_factor"],
+            "density_measured": info["density_measured"],
+            "density_rho0": float(info["density_rho0"]),
+            "simulator": info["simulator"],
+            "wall_s": self.wall_s or (time.perf_counter() - self.t0),
+        }
+        for name, values in info["traffic"].items():
+            record[f"traffic_{name}"] = [float(v) for v in values]
+        for key, value in policy_stats.items():
+            record[f"policy_{key}"] = value
+        return record
+
+
+def run_episode(env: Any, policy: Policy, seed: int) -> dict[str, Any]:
+    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; the per-episode record."""
     obs, info = env.reset(seed=seed)
     policy.reset(seed=seed, info=info)
-    ret = cost = cost_drf = cost_out = cost_col = 0.0
-    speeds: list[float] = []
-    crashed = offroad = False
-    distance = 0.0
-    steps = 0
+    rec = EpisodeRecorder(seed, info)
     done = False
     while not done:
         action = policy.act(obs)
         obs, reward, terminated, truncated, step_info = env.step(action)
-        ret += reward
-        cost += step_info["cost"]
-        cost_drf += step_info["cost_drf"]
-        cost_out += step_info["cost_out"]
-        cost_col += step_info["cost_col"]
-        speeds.append(step_info["speed"])
-        crashed |= step_info["crashed"]
-        offroad |= step_info["offroad"]
-        distance = step_info["distance"]
-        steps += 1
+        rec.add(reward, step_info)
         done = terminated or truncated
-    record: dict[str, Any] = {
-        "seed": seed,
-        "return": ret,
-        "cost": cost,
-        "cost_drf": cost_drf,
-        "cost_out": cost_out,
-        "cost_col": cost_col,
-        "success": not (crashed or offroad),
-        "crashed": crashed,
-        "offroad": offroad,
-        "steps": steps,
-        "mean_speed": float(np.mean(speeds)) if speeds else 0.0,
-        "distance": distance,
-        "density_level": info["density_level"],
-        "density_factor": info["density_factor"],
-        "density_measured": info["density_measured"],
-        "density_rho0": float(info["density_rho0"]),
-        "simulator": info["simulator"],
-        "wall_s": time.perf_counter() - t0,
-    }
-    for name, values in info["traffic"].items():
-        record[f"traffic_{name}"] = [float(v) for v in values]
-    for key, value in policy.episode_stats().items():
-        record[f"policy_{key}"] = value
-    return record
+    rec.finish()
+    return rec.record(policy.episode_stats())
+
+
+def run_episode_group(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[int]) -> list[dict[str, Any]]:
+    """``len(seeds)`` episodes in lockstep, episode ``i`` on ``envs[i]`` from ``reset(seed=seeds[i])``.
+
+    Every step the policy acts once for all live episodes (a finished one drops out of the
+    batch); records come back in ``seeds`` order and equal :func:`run_episode`'s in form.
+    """
+    if len(envs) < len(seeds):
+        raise ValueError(f"{len(seeds)} episodes need as many envs, got {len(envs)}")
+    first = [env.reset(seed=s) for env, s in zip(envs, seeds, strict=False)]
+    infos = [info for _, info in first]
+    obs = np.stack([o for o, _ in first])
+    policy.reset(seeds=list(seeds), infos=infos)
+    recs = [EpisodeRecorder(s, info) for s, info in zip(seeds, infos, strict=True)]
+    live = np.ones(len(seeds), dtype=bool)
+    while live.any():
+        actions = policy.act(obs, live)
+        for i in np.flatnonzero(live):
+            o, reward, terminated, truncated, step_info = envs[i].step(actions[i])
+            recs[i].add(reward, step_info)
+            obs[i] = o
+            if terminated or truncated:
+                live[i] = False
+                recs[i].finish()
+    return [rec.record(policy.episode_stats(i)) for i, rec in enumerate(recs)]

@@ -3,6 +3,11 @@
 Each actor (one CPU) builds the policy once and one env per density, then runs episodes on request;
 results stream back in completion order with a progress bar. Records are plain dicts, so the
 tables are rebuilt from the saved Parquet file, never from logs.
+
+A policy with a batched form (a trained checkpoint: one planning call for many envs costs far less
+than as many single calls, docs/PLANNER.md) runs in *groups*: ``batch`` episodes of one density
+stepped in lockstep by one actor. Groups are cut in the driver from the task list alone, so the
+records do not depend on the number of workers or on scheduling.
 """
 
 from __future__ import annotations
@@ -18,6 +23,9 @@ from typing import Any
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import PolicySpec
 from wmrmoe_ray.eval.seeds import eval_seeds
+
+# episodes per group for batched policies (docs/PLANNER.md: B = 8 plans 2.3x faster per decision)
+DEFAULT_BATCH = 8
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,30 @@ class EpisodeWorker:
             self._envs[key] = HighwayCMDPEnv(cfg)
             self._policies[key] = self.policy_spec.build(cfg)
         record = run_episode(self._envs[key], self._policies[key], task.seed)
+        return self._label(record, task)
+
+    def run_group(self, tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
+        """Episodes of one env config in lockstep through the policy's batched form."""
+        from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+        from wmrmoe_ray.eval.episode import run_episode_group
+
+        key = json.dumps(tasks[0].env_config, sort_keys=True)
+        if any(json.dumps(t.env_config, sort_keys=True) != key for t in tasks):
+            raise ValueError("a group's episodes must share one env config")
+        gkey = f"group:{key}"
+        cfg = CMDPConfig.from_dict(tasks[0].env_config)
+        envs = self._envs.setdefault(gkey, [])
+        while len(envs) < len(tasks):
+            envs.append(HighwayCMDPEnv(cfg))
+        if gkey not in self._policies:
+            policy = self.policy_spec.build_batch(cfg)
+            if policy is None:
+                raise ValueError(f"policy {self.policy_spec.label} has no batched form")
+            self._policies[gkey] = policy
+        records = run_episode_group(envs, self._policies[gkey], [t.seed for t in tasks])
+        return [self._label(r, t) for r, t in zip(records, tasks, strict=True)]
+
+    def _label(self, record: dict[str, Any], task: EpisodeTask) -> dict[str, Any]:
         record["policy"] = self.policy_spec.label
         record["episode"] = task.index
         record["host"] = socket.gethostname()
@@ -72,10 +104,36 @@ def make_tasks(configs: Sequence[CMDPConfig], episodes: int, seed_bank: int) -> 
     return tasks
 
 
+def make_groups(tasks: Sequence[EpisodeTask], batch: int) -> list[list[EpisodeTask]]:
+    """Cut ``tasks`` into groups of at most ``batch`` episodes sharing one env config.
+
+    Within a config, groups are consecutive in task order; groups of different configs are
+    interleaved (as the tasks are), so partial progress covers every density.
+    """
+    if batch < 1:
+        raise ValueError(f"batch {batch}: give at least 1 episode per group")
+    per_cfg: dict[str, list[EpisodeTask]] = {}
+    for t in tasks:
+        per_cfg.setdefault(json.dumps(t.env_config, sort_keys=True), []).append(t)
+    chunked = [[ts[i : i + batch] for i in range(0, len(ts), batch)] for ts in per_cfg.values()]
+    groups = []
+    for j in range(max((len(c) for c in chunked), default=0)):
+        groups.extend(c[j] for c in chunked if j < len(c))
+    return groups
+
+
 def run_tasks(
-    policy: PolicySpec, tasks: Sequence[EpisodeTask], workers: int, progress: bool = True
+    policy: PolicySpec,
+    tasks: Sequence[EpisodeTask],
+    workers: int,
+    progress: bool = True,
+    batch: int = 1,
 ) -> list[dict[str, Any]]:
-    """Run ``tasks`` on ``workers`` Ray actors (Ray must be initialised)."""
+    """Run ``tasks`` on ``workers`` Ray actors (Ray must be initialised).
+
+    ``batch`` > 1 runs a policy that has a batched form in groups of that many episodes
+    (module docstring); other policies run episode by episode whatever ``batch`` is.
+    """
     import ray
     from ray.util import ActorPool
     from tqdm import tqdm
@@ -83,6 +141,17 @@ def run_tasks(
     actor_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(EpisodeWorker)
     actors = [actor_cls.remote(policy) for _ in range(workers)]
     pool = ActorPool(actors)
+    if batch > 1 and policy.batches:
+        jobs: list[Any] = make_groups(tasks, batch)
+
+        def submit(actor: Any, job: Any) -> Any:
+            return actor.run_group.remote(job)
+    else:
+        jobs = list(tasks)
+
+        def submit(actor: Any, job: Any) -> Any:
+            return actor.run.remote(job)
+
     records: list[dict[str, Any]] = []
     successes = 0
     bar = tqdm(
@@ -95,10 +164,11 @@ def run_tasks(
     )
     t0 = time.perf_counter()
     try:
-        for rec in pool.map_unordered(lambda a, t: a.run.remote(t), list(tasks)):
-            records.append(rec)
-            successes += bool(rec["success"])
-            bar.update(1)
+        for result in pool.map_unordered(submit, jobs):
+            done = result if isinstance(result, list) else [result]
+            records.extend(done)
+            successes += sum(bool(rec["success"]) for rec in done)
+            bar.update(len(done))
             bar.set_postfix(
                 SR=f"{100.0 * successes / len(records):.1f}%",
                 eps_per_s=f"{len(records) / (time.perf_counter() - t0):.2f}",

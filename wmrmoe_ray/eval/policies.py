@@ -32,6 +32,21 @@ class Policy(Protocol):
         ...
 
 
+class BatchPolicy(Protocol):
+    """A policy that acts for a group of episodes at once (one batched call per step).
+
+    ``reset`` starts ``len(seeds)`` episodes; ``act(obs (K, D), live (K,) bool)`` returns
+    ``(K, 2)`` actions (rows of finished episodes are ignored); ``episode_stats(i)`` is episode
+    ``i``'s extra figures.
+    """
+
+    def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None: ...
+
+    def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray: ...
+
+    def episode_stats(self, index: int) -> dict[str, float]: ...
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """A resolved, picklable policy description."""
@@ -55,25 +70,51 @@ class PolicySpec:
             return loader(self.path or "", env_cfg, self.options)
         return _BUILDERS[self.name](env_cfg, self.options)
 
+    def build_batch(self, env_cfg: CMDPConfig) -> BatchPolicy | None:
+        """The batched form of this policy, or None if it has none (it then runs episode by episode)."""
+        if self.name != "checkpoint":
+            return None
+        batch_loader = _resolve_batch_loader(self.path or "")
+        return None if batch_loader is None else batch_loader(self.path or "", env_cfg, dict(self.options))
+
+    @property
+    def batches(self) -> bool:
+        """Whether :meth:`build_batch` gives a batched policy."""
+        return self.name == "checkpoint" and _resolve_batch_loader(self.path or "") is not None
+
 
 Builder = Callable[[CMDPConfig, dict[str, Any]], Policy]
 CheckpointLoader = Callable[[str, CMDPConfig, dict[str, Any]], Policy]
+BatchLoader = Callable[[str, CMDPConfig, dict[str, Any]], BatchPolicy]
 _BUILDERS: dict[str, Builder] = {}
-_LOADERS: list[tuple[Callable[[str], bool], CheckpointLoader]] = []
+_LOADERS: list[tuple[Callable[[str], bool], CheckpointLoader, BatchLoader | None]] = []
 
 
 def register_builder(name: str, builder: Builder) -> None:
     _BUILDERS[name] = builder
 
 
-def register_checkpoint_loader(matches: Callable[[str], bool], loader: CheckpointLoader) -> None:
-    """Register a loader for checkpoint directories that ``matches(path)`` recognises."""
-    _LOADERS.append((matches, loader))
+def register_checkpoint_loader(
+    matches: Callable[[str], bool], loader: CheckpointLoader, batch_loader: BatchLoader | None = None
+) -> None:
+    """Register a loader for checkpoint directories that ``matches(path)`` recognises.
+
+    ``batch_loader``, if given, builds the batched form (:class:`BatchPolicy`) of the same policy.
+    """
+    _LOADERS.append((matches, loader, batch_loader))
+
+
+def _resolve_batch_loader(path: str) -> BatchLoader | None:
+    _ensure_loaders()
+    for matches, _, batch_loader in _LOADERS:
+        if matches(path):
+            return batch_loader
+    return None
 
 
 def _resolve_loader(path: str) -> CheckpointLoader:
     _ensure_loaders()
-    for matches, loader in _LOADERS:
+    for matches, loader, _ in _LOADERS:
         if matches(path):
             return loader
     raise ValueError(

@@ -180,7 +180,12 @@ class WMRMoE(Algorithm):
             ),
         }
         for _ in range(max(owed, 0)):
-            batch = self.replay.sample(B, T)
+            batch = self.replay.sample(
+                B,
+                T,
+                cost_fraction=cfg.training.cost_replay_fraction,
+                cost_threshold=cfg.training.cost_replay_threshold,
+            )
             learner_results = self.learner_group.update(
                 batch=SampleBatch(batch).as_multi_agent(), timesteps=timesteps
             )

@@ -97,17 +97,40 @@ class SequenceReplay:
     def can_sample(self, batch_length: int) -> bool:
         return self.size >= batch_length
 
-    def sample(self, batch_size: int, batch_length: int) -> dict[str, np.ndarray]:
+    def sample(
+        self,
+        batch_size: int,
+        batch_length: int,
+        cost_fraction: float = 0.0,
+        cost_threshold: float = 1.0,
+    ) -> dict[str, np.ndarray]:
         """``batch_size`` windows of ``batch_length`` consecutive rows: arrays ``(B, T, ...)``.
 
         Each window starts at a uniformly drawn row; it starts a new sequence there
         (``is_first`` set on its first row, as the RSSM has no state from before it).
+
+        Cost-prioritised replay: ``round(cost_fraction * batch_size)`` of the windows are instead
+        placed around a uniformly drawn row whose cost is ``>= cost_threshold`` (a collision, a
+        road departure, a near miss), at a uniformly drawn position inside the window; these rows
+        are rare (about one per crashed episode), and a cost head fitted on uniform windows
+        predicts too little cost just before them (docs/TRAINING.md). With no such row stored, all
+        windows are uniform.
         """
         if not self.can_sample(batch_length):
             raise ValueError(f"replay holds {self.size} rows, fewer than one window of {batch_length}")
         # valid starts: windows inside [oldest, newest] without wrapping over ptr
         oldest = self.ptr if self.size == self.capacity else 0
-        offsets = self.rng.integers(0, self.size - batch_length + 1, size=batch_size)
+        last_start = self.size - batch_length  # largest valid offset (relative to oldest)
+        offsets = self.rng.integers(0, last_start + 1, size=batch_size)
+        n_cost = round(cost_fraction * batch_size)
+        if n_cost > 0:
+            cost = self.data["cost"]
+            rel_cost = cost[: self.size] if oldest == 0 else np.concatenate([cost[oldest:], cost[:oldest]])
+            events = np.flatnonzero(rel_cost >= cost_threshold)  # offsets relative to oldest
+            if events.size:
+                ev = events[self.rng.integers(0, events.size, size=n_cost)]
+                pos = self.rng.integers(0, batch_length, size=n_cost)  # the event's place in the window
+                offsets[:n_cost] = np.clip(ev - pos, 0, last_start)
         starts = (oldest + offsets) % self.capacity
         idx = (starts[:, None] + np.arange(batch_length)[None, :]) % self.capacity
         out = {k: v[idx] for k, v in self.data.items()}

@@ -106,7 +106,7 @@ def evaluate_trials(
     spec: SweepSpec, out: Path, trials: list[dict[str, Any]], workers: int, progress: bool = True
 ) -> list[dict[str, Any]]:
     """Harness evaluation of each trial's final checkpoint at every density (cached per trial)."""
-    from wmrmoe_ray.eval.harness import make_tasks, run_tasks
+    from wmrmoe_ray.eval.harness import DEFAULT_BATCH, make_tasks, run_tasks
     from wmrmoe_ray.eval.policies import resolve
 
     cache = out / "eval"
@@ -125,7 +125,7 @@ def evaluate_trials(
         _, env_cfg = cell_configs(spec, trial["cell"])
         configs = [env_cfg.replace(density=_density_value(d)) for d in spec.budget.densities]
         tasks = make_tasks(configs, spec.budget.eval_episodes, 0)
-        recs = run_tasks(policy, tasks, workers, progress=progress)
+        recs = run_tasks(policy, tasks, workers, progress=progress, batch=DEFAULT_BATCH)
         for r in recs:
             r["trial_id"] = trial["trial_id"]
             r["cell"] = cell_label(trial["cell"])
@@ -146,7 +146,7 @@ def _density_value(d: str) -> Any:
 
 
 def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = True) -> list[dict[str, Any]]:
-    from wmrmoe_ray.eval.harness import make_tasks, run_tasks
+    from wmrmoe_ray.eval.harness import DEFAULT_BATCH, make_tasks, run_tasks
     from wmrmoe_ray.eval.policies import resolve
 
     records: list[dict[str, Any]] = []
@@ -155,7 +155,11 @@ def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = Tr
     for i, ckpt in enumerate(spec.checkpoints):
         policy = resolve(ckpt)
         recs = run_tasks(
-            policy, make_tasks(configs, spec.budget.eval_episodes, 0), workers, progress=progress
+            policy,
+            make_tasks(configs, spec.budget.eval_episodes, 0),
+            workers,
+            progress=progress,
+            batch=DEFAULT_BATCH,
         )
         for r in recs:
             r["trial_id"] = f"checkpoint_{i}"

@@ -1,0 +1,122 @@
+"""Batched evaluation: episodes of one density stepped in lockstep through one planning call."""
+
+import numpy as np
+import pytest
+import torch
+
+from wmrmoe_ray.core.config import MethodConfig, build_parts
+from wmrmoe_ray.envs.config import CMDPConfig
+from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy, CheckpointPolicy
+from wmrmoe_ray.eval.episode import run_episode, run_episode_group
+from wmrmoe_ray.eval.harness import EpisodeTask, make_groups, make_tasks, run_tasks
+from wmrmoe_ray.eval.policies import RulePolicy, resolve
+from wmrmoe_ray.rllib.policy_file import save_policy
+
+ENV = {"vehicles_count": 6, "duration": 2.0}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = MethodConfig.from_preset("debug")
+    parts = build_parts(cfg)
+    state = {"lagrange_lambda": torch.tensor(0.3)}
+    for name, part in (
+        ("world_model", parts.world_model),
+        ("expert", parts.expert),
+        ("router", parts.router),
+    ):
+        state.update({f"{name}.{k}": v for k, v in part.state_dict().items()})
+    d = tmp_path_factory.mktemp("ckpt")
+    save_policy(str(d), state, cfg.to_dict(), ENV)
+    return str(d)
+
+
+def env_cfg(density="high"):
+    return CMDPConfig.from_dict({**ENV, "density": density})
+
+
+class Singles:
+    """K deterministic single-env policies behind the batch interface (tests the lockstep loop)."""
+
+    def __init__(self, policies):
+        self.policies = policies
+
+    def reset(self, *, seeds, infos):
+        for p, s, i in zip(self.policies, seeds, infos, strict=False):
+            p.reset(seed=s, info=i)
+
+    def act(self, obs, live):
+        out = np.full((len(self.policies), 2), np.nan)
+        for i in np.flatnonzero(live):
+            out[i] = self.policies[i].act(obs[i])
+        return out
+
+    def episode_stats(self, index):
+        return self.policies[index].episode_stats()
+
+
+def without_wall(rec):
+    return {k: v for k, v in rec.items() if k != "wall_s"}
+
+
+def test_lockstep_group_gives_the_records_of_single_episodes():
+    cfg = env_cfg("high")
+    seeds = [11, 12, 13, 14, 15]
+    single = [without_wall(run_episode(HighwayCMDPEnv(cfg), RulePolicy(cfg, {}), s)) for s in seeds]
+    envs = [HighwayCMDPEnv(cfg) for _ in seeds]
+    group = run_episode_group(envs, Singles([RulePolicy(cfg, {}) for _ in seeds]), seeds)
+    assert [without_wall(r) for r in group] == single
+
+
+def test_a_group_of_one_is_the_single_checkpoint_policy(checkpoint):
+    cfg = env_cfg("medium")
+    a = run_episode(HighwayCMDPEnv(cfg), CheckpointPolicy(checkpoint, cfg, {}), 7)
+    (b,) = run_episode_group([HighwayCMDPEnv(cfg)], CheckpointBatchPolicy(checkpoint, cfg, {}), [7])
+    assert without_wall(a) == without_wall(b)
+    assert sum(a[f"policy_w_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_checkpoint_groups_are_repeatable_and_finished_episodes_leave_the_batch(checkpoint):
+    cfg = env_cfg("high").replace(duration=4.0)
+    seeds = [1, 2, 3, 4, 5, 6]
+
+    def group():
+        envs = [HighwayCMDPEnv(cfg) for _ in seeds]
+        return run_episode_group(envs, CheckpointBatchPolicy(checkpoint, cfg, {}), seeds)
+
+    a, b = group(), group()
+    assert [without_wall(r) for r in a] == [without_wall(r) for r in b]
+    steps = [r["steps"] for r in a]
+    assert all(1 <= s <= 40 for s in steps)
+    assert [r["seed"] for r in a] == seeds
+    for r in a:
+        assert 0.0 <= r["policy_feasible_frac"] <= 1.0
+
+
+def test_groups_share_a_density_and_cover_every_task():
+    configs = [env_cfg(d) for d in ("low", "medium", "high")]
+    tasks = make_tasks(configs, 10, 0)
+    groups = make_groups(tasks, 4)
+    assert sorted((t.index, t.env_config["density"]) for g in groups for t in g) == sorted(
+        (t.index, t.env_config["density"]) for t in tasks
+    )
+    for g in groups:
+        assert len({t.env_config["density"] for t in g}) == 1 and 1 <= len(g) <= 4
+    assert [g[0].env_config["density"] for g in groups[:3]] == ["low", "medium", "high"]
+    assert make_groups(tasks, 4) == groups
+    with pytest.raises(ValueError, match="at least 1"):
+        make_groups(tasks, 0)
+    assert all(isinstance(t, EpisodeTask) for g in groups for t in g)
+
+
+def test_batched_records_do_not_depend_on_the_number_of_workers(checkpoint, ray_local):
+    spec = resolve(checkpoint)
+    assert spec.batches and not resolve("idm-mobil").batches
+    tasks = make_tasks([env_cfg("medium"), env_cfg("high")], 5, 0)
+    one = run_tasks(spec, tasks, 1, progress=False, batch=3)
+    two = run_tasks(spec, tasks, 2, progress=False, batch=3)
+    key = ("density_level", "episode", "seed", "return", "cost", "steps", "success")
+    assert [tuple(r[k] for k in key) for r in one] == [tuple(r[k] for k in key) for r in two]
+    assert len(one) == 10
