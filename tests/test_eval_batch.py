@@ -120,3 +120,31 @@ def test_batched_records_do_not_depend_on_the_number_of_workers(checkpoint, ray_
     key = ("density_level", "episode", "seed", "return", "cost", "steps", "success")
     assert [tuple(r[k] for k in key) for r in one] == [tuple(r[k] for k in key) for r in two]
     assert len(one) == 10
+
+
+def test_planner_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint):
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    cfg = env_cfg("medium")
+    p = CheckpointBatchPolicy(checkpoint, cfg, {"planner": {"horizon": 5, "cost_budget": 0.25}, "seed": 2})
+    assert p.cfg.planner.horizon == 5 and p.cfg.planner.cost_budget == 0.25
+    base = CheckpointBatchPolicy(checkpoint, cfg, {})
+    assert base.cfg.planner.horizon == MethodConfig.from_preset("debug").planner.horizon
+    (rec,) = run_episode_group([HighwayCMDPEnv(cfg)], p, [3])
+    assert rec["steps"] >= 1
+    with pytest.raises(ConfigError, match="horizn"):
+        CheckpointBatchPolicy(checkpoint, cfg, {"planner": {"horizn": 5}})
+    with pytest.raises(ValueError, match=r"planner\.<key>"):
+        CheckpointBatchPolicy(checkpoint, cfg, {"world_model": {"deter": 8}})
+
+
+def test_eval_cli_names_a_bad_planner_option(checkpoint, tmp_path, capsys):
+    from wmrmoe_ray.cli import main
+
+    out = tmp_path / "out"
+    argv = ["eval", "--policy", checkpoint, "--episodes", "1", "--out", str(out)]
+    assert main([*argv, "--policy-option", "planner.cost_budget=-1"]) == 2
+    assert "planner.cost_budget" in capsys.readouterr().err
+    assert main([*argv, "--batch", "0"]) == 2
+    assert "--batch 0" in capsys.readouterr().err
+    assert not out.exists()

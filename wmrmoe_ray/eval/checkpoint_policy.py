@@ -18,12 +18,19 @@ from wmrmoe_ray.eval.policies import register_checkpoint_loader
 from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
 
 
-def build_agent(payload: dict[str, Any]) -> tuple[Any, Any, float]:
-    """Parts and :class:`Agent` from a payload; returns ``(agent, method_cfg, lambda)``."""
+def build_agent(payload: dict[str, Any], planner: dict[str, Any] | None = None) -> tuple[Any, Any, float]:
+    """Parts and :class:`Agent` from a payload; returns ``(agent, method_cfg, lambda)``.
+
+    ``planner`` overrides the checkpoint's planner settings (strictly validated): the planner has
+    no weights, so its horizon, budget ``d_H``, candidates etc. may differ from training's.
+    """
     from wmrmoe_ray.core.agent import Agent
     from wmrmoe_ray.core.config import MethodConfig, build_parts
 
-    cfg = MethodConfig.from_dict(payload["method"])
+    method = payload["method"]
+    if planner:
+        method = {**method, "planner": {**method.get("planner", {}), **planner}}
+    cfg = MethodConfig.from_dict(method)
     parts = build_parts(cfg)
     state = payload["state_dict"]
     for name, part in (
@@ -49,14 +56,19 @@ class CheckpointBatchPolicy:
     """
 
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
-        payload = load_policy_payload(resolve_checkpoint_dir(path))
-        self.agent, self.cfg, self.lagrange_lambda = build_agent(payload)
-        self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
-        self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
         options = dict(options or {})
         seed = int(options.pop("seed", 0))
-        if options:
-            raise ValueError(f"checkpoint policies take only the option 'seed', got {sorted(options)}")
+        planner = options.pop("planner", {})
+        if options or not isinstance(planner, dict):
+            bad = sorted(options) or ["planner"]
+            raise ValueError(
+                f"checkpoint policies take the options 'seed' and 'planner.<key>' "
+                f"(e.g. planner.cost_budget=0.5), got {bad}"
+            )
+        payload = load_policy_payload(resolve_checkpoint_dir(path))
+        self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, planner)
+        self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
+        self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
         self._base_seed = seed
         self._gen = torch.Generator().manual_seed(seed)
         self._state: dict[str, torch.Tensor] = {}

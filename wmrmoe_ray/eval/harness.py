@@ -24,7 +24,7 @@ from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import PolicySpec
 from wmrmoe_ray.eval.seeds import eval_seeds
 
-# episodes per group for batched policies (docs/PLANNER.md: B = 8 plans 2.3x faster per decision)
+# episodes per group for batched policies (README "Planner latency": B = 8 costs 3.1x B = 1)
 DEFAULT_BATCH = 8
 
 
