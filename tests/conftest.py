@@ -42,3 +42,21 @@ def make_obs(layout, ego_y=4.0, ego_v=25.0, heading=0.0, neighbours=(), progress
     norm[FEATURES_PER_VEHICLE * (1 + len(neighbours)) :] = 0.0
     assert np.all(np.abs(norm) <= 1.0), "test scene outside the normalisation range"
     return norm.astype(np.float32)
+
+
+def write_debug_checkpoint(directory, lagrange_lambda, env_config):
+    """A ``wmrmoe_policy.pt`` of freshly initialised debug-preset parts (seeded) in ``directory``."""
+    import torch
+
+    from wmrmoe_ray.core.config import MethodConfig, build_parts
+    from wmrmoe_ray.rllib.policy_file import save_policy
+
+    torch.manual_seed(0)
+    cfg = MethodConfig.from_preset("debug")
+    parts = build_parts(cfg)
+    state = {"lagrange_lambda": torch.tensor(lagrange_lambda)}
+    for name in ("world_model", "expert", "router"):
+        part = getattr(parts, name)
+        state.update({f"{name}.{k}": v for k, v in part.state_dict().items()})
+    save_policy(str(directory), state, cfg.to_dict(), env_config)
+    return directory

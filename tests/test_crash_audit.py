@@ -2,28 +2,16 @@
 
 import numpy as np
 import pytest
-import torch
 
-from wmrmoe_ray.core.config import MethodConfig, build_parts
 from wmrmoe_ray.offline.crash_audit import audit, main, render
-from wmrmoe_ray.rllib.policy_file import save_policy
+
+from .conftest import write_debug_checkpoint
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = MethodConfig.from_preset("debug")
-    parts = build_parts(cfg)
-    state = {"lagrange_lambda": torch.tensor(0.7)}
-    for name, part in (
-        ("world_model", parts.world_model),
-        ("expert", parts.expert),
-        ("router", parts.router),
-    ):
-        state.update({f"{name}.{k}": v for k, v in part.state_dict().items()})
-    d = tmp_path_factory.mktemp("ckpt")
-    save_policy(str(d), state, cfg.to_dict(), {"vehicles_count": 6, "duration": 2.0})
-    return d
+    env = {"vehicles_count": 6, "duration": 2.0}
+    return write_debug_checkpoint(tmp_path_factory.mktemp("ckpt"), 0.7, env)
 
 
 def test_audit_accounts_for_every_step_and_sums_the_realised_cost(checkpoint):

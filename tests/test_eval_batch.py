@@ -2,35 +2,23 @@
 
 import numpy as np
 import pytest
-import torch
 
-from wmrmoe_ray.core.config import MethodConfig, build_parts
+from wmrmoe_ray.core.config import MethodConfig
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
 from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy, CheckpointPolicy
 from wmrmoe_ray.eval.episode import run_episode, run_episode_group
 from wmrmoe_ray.eval.harness import EpisodeTask, make_groups, make_tasks, run_tasks
 from wmrmoe_ray.eval.policies import RulePolicy, resolve
-from wmrmoe_ray.rllib.policy_file import save_policy
+
+from .conftest import write_debug_checkpoint
 
 ENV = {"vehicles_count": 6, "duration": 2.0}
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = MethodConfig.from_preset("debug")
-    parts = build_parts(cfg)
-    state = {"lagrange_lambda": torch.tensor(0.3)}
-    for name, part in (
-        ("world_model", parts.world_model),
-        ("expert", parts.expert),
-        ("router", parts.router),
-    ):
-        state.update({f"{name}.{k}": v for k, v in part.state_dict().items()})
-    d = tmp_path_factory.mktemp("ckpt")
-    save_policy(str(d), state, cfg.to_dict(), ENV)
-    return str(d)
+    return str(write_debug_checkpoint(tmp_path_factory.mktemp("ckpt"), 0.3, ENV))
 
 
 def env_cfg(density="high"):

@@ -69,7 +69,7 @@ class EpisodeRecorder:
             "density_measured": info["density_measured"],
             "density_rho0": float(info["density_rho0"]),
             "simulator": info["simulator"],
-            "wall_s": self.wall_s or (time.perf_counter() - self.t0),
+            "wall_s": self.wall_s,
         }
         for name, values in info["traffic"].items():
             record[f"traffic_{name}"] = [float(v) for v in values]

@@ -124,9 +124,8 @@ class SequenceReplay:
         offsets = self.rng.integers(0, last_start + 1, size=batch_size)
         n_cost = round(cost_fraction * batch_size)
         if n_cost > 0:
-            cost = self.data["cost"]
-            rel_cost = cost[: self.size] if oldest == 0 else np.concatenate([cost[oldest:], cost[:oldest]])
-            events = np.flatnonzero(rel_cost >= cost_threshold)  # offsets relative to oldest
+            rows = np.flatnonzero(self.data["cost"][: self.size] >= cost_threshold)
+            events = np.sort((rows - oldest) % self.capacity)  # offsets relative to oldest
             if events.size:
                 ev = events[self.rng.integers(0, events.size, size=n_cost)]
                 pos = self.rng.integers(0, batch_length, size=n_cost)  # the event's place in the window
