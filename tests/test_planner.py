@@ -172,6 +172,59 @@ def test_no_feasible_candidate_takes_the_lowest_cost_fallback_and_traces_it():
     assert bool((loose.action[:, 0] > 0.7).all()), loose.action
 
 
+def test_rule_shield_executes_the_rule_action_only_when_the_plan_is_infeasible():
+    # nothing is feasible: with infeasible_action="rule" the executed action is g(o_t), traced
+    dyn = PointDynamics(lambda p, a: a[..., 0], cost_fn=lambda p, a: 1.0 + a[..., 0] ** 2)
+    obs = torch.stack([torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=y)).float() for y in (0.0, 4.0)])
+    rule = RuleExpert()
+    shield = _plan(dyn, _cfg(cost_budget=0.5, infeasible_action="rule"), batch=2, obs=obs, rule=rule)
+    assert bool(shield.trace.shielded.all()) and not bool(shield.trace.plan_feasible.any())
+    assert torch.allclose(shield.action, rule(obs).float().clamp(-1, 1))
+    plain = _plan(dyn, _cfg(cost_budget=0.5), batch=2, obs=obs, rule=rule)
+    assert not bool(plain.trace.shielded.any())
+    assert torch.equal(plain.action, plain.trace.plan[:, 0])  # the lowest-cost plan's action
+    assert not torch.allclose(plain.action, shield.action, atol=0.05)
+    # a budget everything meets: the shield never acts, the plan's first action is executed
+    loose = _plan(dyn, _cfg(cost_budget=100.0, infeasible_action="rule"), batch=2, obs=obs, rule=rule)
+    assert not bool(loose.trace.shielded.any())
+    assert torch.equal(loose.action, loose.trace.plan[:, 0])
+    with pytest.raises(ValueError, match="infeasible_action='rule' needs the rule expert"):
+        _plan(dyn, _cfg(infeasible_action="rule"), batch=2, obs=obs)
+
+
+def test_comfort_term_is_the_known_action_change_penalty_and_smooths_the_plan():
+    # zero model reward: R is exactly -w * sum_k gamma^k (w_a |da_k| + w_s |ds_k|), a_{-1} = prev
+    dyn = PointDynamics(lambda p, a: torch.zeros_like(a[..., 0]))
+    cfg = _cfg(comfort_weight=2.0, gamma=0.9, iterations=1)
+    prev = torch.tensor([[0.5, -0.2], [0.0, 0.0]])
+    res = _plan(dyn, cfg, batch=2, prev_action=prev)
+    seq = res.trace.plan  # (B, H, A)
+    steps = torch.cat([prev[:, None], seq], 1).diff(dim=1).abs()  # (B, H, A)
+    disc = 0.9 ** torch.arange(5.0)
+    expected = -2.0 * ((steps[..., 0] * 0.2 + steps[..., 1] * 1.0) * disc).sum(-1)
+    assert torch.allclose(res.trace.plan_return, expected, atol=1e-5)
+    # with reward pulling toward a* and the comfort term on, the first action moves toward prev
+    a_star, prev = [0.3, -0.5], torch.tensor([[0.3, 0.5]])
+    far = _plan(PointDynamics(_target(a_star)), _cfg(iterations=8), prev_action=prev)
+    near = _plan(PointDynamics(_target(a_star)), _cfg(iterations=8, comfort_weight=1.0), prev_action=prev)
+    assert float((near.action - prev).abs().sum()) < float((far.action - prev).abs().sum()) - 0.1
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(infeasible_action="brake"), "infeasible_action"),
+        (dict(comfort_weight=-1.0), "comfort_weight"),
+        (dict(comfort_action_weights=(0.2,)), "comfort_action_weights"),
+    ],
+)
+def test_shield_and_comfort_settings_are_validated(bad, match):
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        PlannerConfig(**bad).validate()
+
+
 def test_partly_feasible_elites_are_feasible():
     # cost only when a[1] > 0; the best return is at a[1] = +1: the constraint must win
     dyn = PointDynamics(lambda p, a: a[..., 1], cost_fn=lambda p, a: (a[..., 1] > 0).float())

@@ -44,6 +44,7 @@ TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
     "router_weights": (N_EXPERTS,),
     "feasible_frac": (),
     "fallback": (),
+    "shielded": (),  # 1 where the rule expert's action replaced an infeasible plan's
     "plan_cost": (),
 }
 
@@ -121,6 +122,7 @@ class Agent:
                 memory=memory,
                 lagrange_lambda=float(lagrange_lambda),
                 critic=parts.expert.values if self.cfg.planner.terminal_value else None,
+                prev_action=state["prev_action"] * (~first)[:, None].float(),  # env: zeros at reset
             )
             action, memory, tr = result.action, result.memory, result.trace
             n = tr.candidate_expert.shape[1]
@@ -134,6 +136,7 @@ class Agent:
                 router_weights=tr.router_weights,
                 feasible_frac=tr.feasible_count.float() / n,
                 fallback=tr.fallback.float(),
+                shielded=tr.shielded.float(),
                 plan_cost=tr.plan_cost,
             )
         elif mode == "rule":

@@ -111,6 +111,15 @@ class PlannerConfig:
     use_memory_expert: bool = True  # ablation "w/o GMM Expert" when false
     use_rule_expert: bool = True  # ablation "w/o Rule Expert" when false
     plain_cem: bool = False  # one Gaussian, executes its final mean (the CEM baseline)
+    # known comfort term (docs/PLANNER.md): R -= comfort_weight * sum_k gamma^k alive_k
+    # (w_a |a_k - a_{k-1}| + w_s |delta_k - delta_{k-1}|), a_{-1} = the executed previous action
+    comfort_weight: float = 0.0
+    comfort_action_weights: tuple[float, float] = (0.2, 1.0)  # (w_a, w_s): the env's reward.w_a, w_s
+    comfort_steps: int = 0  # steps k < comfort_steps of the term (0: all H; 1: the executed change only)
+    # executed action when the chosen plan is infeasible (C > d_H): the plan's ("lowest_cost", the
+    # lowest-cost candidate) or the rule expert's g(o_t) on the real observation ("rule": a shield)
+    infeasible_action: Literal["lowest_cost", "rule"] = "lowest_cost"
+    shield_budget: float = 0.0  # "rule" acts when the chosen plan's C > shield_budget (0: d_H)
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -137,6 +146,18 @@ class PlannerConfig:
         check_range("planner.min_std", self.min_std, 0.0, self.init_std, lo_open=True)
         check_range("planner.memory_perturb_std", self.memory_perturb_std, 0.0, 2.0)
         check_range("planner.memory_weight_floor", self.memory_weight_floor, 0.0, 1.0, hi_open=True)
+        check_range("planner.comfort_weight", self.comfort_weight, 0.0, 100.0)
+        check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
+        check_range("planner.shield_budget", self.shield_budget, 0.0)
+        if len(self.comfort_action_weights) != 2 or min(self.comfort_action_weights) < 0.0:
+            raise ConfigError(
+                f"planner.comfort_action_weights={self.comfort_action_weights!r}: give two weights "
+                ">= 0 (w_a, w_s), e.g. [0.2, 1.0] (the env's reward.w_a, reward.w_s)."
+            )
+        if self.infeasible_action not in ("lowest_cost", "rule"):
+            raise ConfigError(
+                f"planner.infeasible_action={self.infeasible_action!r}; choose 'lowest_cost' or 'rule'."
+            )
         if not (self.use_rl_expert or self.use_memory_expert or self.use_rule_expert):
             raise ConfigError(
                 "planner: every expert is disabled (use_rl_expert, use_memory_expert, use_rule_expert); "
@@ -176,6 +197,7 @@ class PlanTrace(NamedTuple):
     plan_return: torch.Tensor  # (B,) R of the executed plan (evaluated in the model)
     plan_cost: torch.Tensor  # (B,) C of the executed plan
     plan_feasible: torch.Tensor  # (B,) bool: plan_cost <= d_H
+    shielded: torch.Tensor  # (B,) bool: the rule expert's action was executed (infeasible_action="rule")
     advantage: torch.Tensor  # (B,) A_raw = J(plan) - mean J(first-iteration candidates), J = R - lambda C
     plan: torch.Tensor  # (B, H, A): the sequence whose first action is executed
 
@@ -190,6 +212,7 @@ class PlanTrace(NamedTuple):
             "planner/plan_return": float(self.plan_return.mean()),
             "planner/plan_cost": float(self.plan_cost.mean()),
             "planner/plan_feasible": float(self.plan_feasible.float().mean()),
+            "planner/shielded": float(self.shielded.float().mean()),
             "planner/advantage": float(self.advantage.mean()),
         }
         for k, name in enumerate(EXPERT_NAMES):
@@ -251,10 +274,12 @@ def _rollout(
     rule_noise: torch.Tensor | None,
     critic: Critic | None,
     lagrange_lambda: float,
+    prev_action: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stage II: roll (B, N, H, A) candidates out; closed-loop slots act from their expert.
 
-    Returns the actions actually taken (B, N, H, A), R (B, N) and C (B, N).
+    Returns the actions actually taken (B, N, H, A), R (B, N) and C (B, N). ``prev_action`` (B, A)
+    is ``a_{-1}`` of the comfort term (zeros when None).
     """
     B, N, H, A = open_actions.shape
     s = expand_state(state, N)
@@ -278,6 +303,14 @@ def _rollout(
     ret = torch.zeros_like(alive)
     cost = torch.zeros_like(alive)
     taken = []
+    comfort = cfg.comfort_weight > 0.0
+    if comfort:
+        w_comf = torch.tensor(cfg.comfort_action_weights, device=feat.device, dtype=feat.dtype)
+        last = (
+            torch.zeros(B * N, A, device=feat.device, dtype=feat.dtype)
+            if prev_action is None
+            else prev_action.to(feat.device, feat.dtype).repeat_interleave(N, 0)
+        )
     for k in range(H):
         a = seq[:, k]
         if rl_idx is not None:
@@ -290,6 +323,9 @@ def _rollout(
             a_rule = (rule_mean + rule.std * rule_noise[rule_idx, k]).clamp(-1.0, 1.0)
             a = a.index_copy(0, rule_idx, a_rule)
         taken.append(a)
+        if comfort and (cfg.comfort_steps == 0 or k < cfg.comfort_steps):
+            ret = ret - cfg.comfort_weight * (cfg.gamma**k) * alive * ((a - last).abs() @ w_comf)
+            last = a
         s = _img_step(dynamics, s, a, generator, cfg.imagine_sample)
         feat = dynamics.features(s)
         pred = dynamics.predict(feat)
@@ -316,6 +352,7 @@ def plan(
     memory: PlannerMemory | None = None,
     lagrange_lambda: float = 0.0,
     critic: Critic | None = None,
+    prev_action: torch.Tensor | None = None,
 ) -> PlanResult:
     """One GMM-CCEM decision for B envs (module docstring).
 
@@ -331,6 +368,8 @@ def plan(
         memory: the previous decision's :class:`PlannerMemory` (None or invalid entries: prior).
         lagrange_lambda: lambda >= 0 (terminal value and advantage; module docstring).
         critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
+        prev_action: ``(B, A)`` the action executed before ``o_t`` (the comfort term's ``a_{-1}``;
+            zeros when None).
     """
     # -- checks ---------------------------------------------------------------------------------
     if cfg.use_rl_expert and actor is None:
@@ -343,6 +382,10 @@ def plan(
         raise ValueError("planner: pass router=..., or set uniform_router=True (the 'w/o Router' ablation)")
     if cfg.terminal_value and critic is None:
         raise ValueError("planner: terminal_value is on but no critic was passed (critic=...)")
+    if cfg.infeasible_action == "rule" and rule is None:
+        raise ValueError(
+            "planner: infeasible_action='rule' needs the rule expert (rule=...), or use 'lowest_cost'"
+        )
     if not lagrange_lambda >= 0.0:
         raise ValueError(f"planner: lagrange_lambda must be >= 0, got {lagrange_lambda}")
     feat0 = dynamics.features(state)
@@ -399,6 +442,7 @@ def plan(
         rule_noise=rule_noise,
         critic=critic,
         lagrange_lambda=lagrange_lambda,
+        prev_action=prev_action,
     )
     labels = expert0
     first_acts, first_ret, first_cost = acts[:, :, 0], ret, cost
@@ -431,6 +475,7 @@ def plan(
                 rule_noise=None,
                 critic=critic,
                 lagrange_lambda=lagrange_lambda,
+                prev_action=prev_action,
             )
 
         # -- Stage III: constraint check and elite selection -------------------------------------
@@ -486,6 +531,7 @@ def plan(
         rule_noise=None,
         critic=critic,
         lagrange_lambda=lagrange_lambda,
+        prev_action=prev_action,
     )
     cand_x = torch.cat([pool_x, mean_x], 1)
     cand_r, cand_c = torch.cat([pool_r, mean_r], 1), torch.cat([pool_c, mean_c], 1)
@@ -503,6 +549,13 @@ def plan(
     j_first = first_ret - lagrange_lambda * first_cost
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
+    plan_feasible = plan_c <= cfg.cost_budget
+    action = plan_seq[:, 0]
+    shielded = torch.zeros(B, dtype=torch.bool, device=dev)
+    if cfg.infeasible_action == "rule":
+        assert rule is not None
+        shielded = plan_c > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
+        action = torch.where(shielded[:, None], rule(obs).to(dt).clamp(-1.0, 1.0), action)
     trace = PlanTrace(
         router_weights=weights,
         budget=budget,
@@ -523,8 +576,9 @@ def plan(
         candidate_expert=expert0,
         plan_return=plan_r,
         plan_cost=plan_c,
-        plan_feasible=plan_c <= cfg.cost_budget,
+        plan_feasible=plan_feasible,
+        shielded=shielded,
         advantage=advantage,
         plan=plan_seq,
     )
-    return PlanResult(plan_seq[:, 0], new_memory, trace)
+    return PlanResult(action, new_memory, trace)

@@ -73,7 +73,7 @@ class CheckpointBatchPolicy:
         self._gen = torch.Generator().manual_seed(seed)
         self._state: dict[str, torch.Tensor] = {}
         self._first = torch.ones(0, dtype=torch.bool)
-        self._sums = torch.zeros(0, 5, dtype=torch.float64)  # w_rl, w_memory, w_rule, U_t, feasible
+        self._sums = torch.zeros(0, 6, dtype=torch.float64)  # w_rl, w_memory, w_rule, U_t, feasible, shielded
         self._n = torch.zeros(0, dtype=torch.float64)
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
@@ -81,7 +81,7 @@ class CheckpointBatchPolicy:
         self._gen = torch.Generator().manual_seed(self._base_seed * 1_000_003 + int(seeds[0]))
         self._state = self.agent.initial_state(k)
         self._first = torch.ones(k, dtype=torch.bool)
-        self._sums = torch.zeros(k, 5, dtype=torch.float64)
+        self._sums = torch.zeros(k, 6, dtype=torch.float64)
         self._n = torch.zeros(k, dtype=torch.float64)
 
     def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
@@ -105,7 +105,13 @@ class CheckpointBatchPolicy:
         self._first[idx] = False
         self.last_trace = trace
         step = torch.cat(
-            [trace["router_weights"], trace["uncertainty"][:, None], trace["feasible_frac"][:, None]], dim=1
+            [
+                trace["router_weights"],
+                trace["uncertainty"][:, None],
+                trace["feasible_frac"][:, None],
+                trace["shielded"][:, None],
+            ],
+            dim=1,
         ).double()
         self._sums[idx] += step
         self._n[idx] += 1.0
@@ -115,7 +121,7 @@ class CheckpointBatchPolicy:
 
     def episode_stats(self, index: int) -> dict[str, float]:
         mean = (self._sums[index] / max(float(self._n[index]), 1.0)).tolist()
-        names = [f"w_{e}" for e in _STAT_EXPERTS] + ["uncertainty", "feasible_frac"]
+        names = [f"w_{e}" for e in _STAT_EXPERTS] + ["uncertainty", "feasible_frac", "shielded"]
         return dict(zip(names, mean, strict=True)) if self._n[index] > 0 else {}
 
 

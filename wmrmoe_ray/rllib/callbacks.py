@@ -40,7 +40,7 @@ class WMRMoECallbacks(RLlibCallback):
             w = np.asarray(episode.get_extra_model_outputs("trace_router_weights", -1), dtype=float)
             data["planned"] = data.get("planned", 0) + 1
             data["w"] = (np.asarray(data.get("w", np.zeros(len(w)))) + w).tolist()
-            for key in ("uncertainty", "feasible_frac", "fallback"):
+            for key in ("uncertainty", "feasible_frac", "fallback", "shielded"):
                 data[key] = data.get(key, 0.0) + float(episode.get_extra_model_outputs(f"trace_{key}", -1))
 
     def on_episode_end(self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
@@ -65,6 +65,7 @@ class WMRMoECallbacks(RLlibCallback):
             values["planner/uncertainty"] = data["uncertainty"] / planned
             values["planner/feasible_frac"] = data["feasible_frac"] / planned
             values["planner/fallback"] = data["fallback"] / planned
+            values["planner/shielded"] = data["shielded"] / planned
         values["planner/planned_frac"] = planned / steps
         for key, value in values.items():
             metrics_logger.log_value(key, float(value), reduce="mean", window=WINDOW)
