@@ -98,6 +98,9 @@ def test_eval_end_to_end_on_local_ray(tmp_path):
     ):
         assert key in row
     assert len(row["traffic_time_wanted"]) == 6
+    for r in table:  # the reward's two terms (w_e = w_c = 1 by default) add up to the return
+        assert r["return"] == pytest.approx(r["return_effi"] + r["return_comf"])
+        assert r["return_comf"] <= 0.0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"low", "high"}
     for level in summary.values():

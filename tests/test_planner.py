@@ -210,12 +210,34 @@ def test_comfort_term_is_the_known_action_change_penalty_and_smooths_the_plan():
     assert float((near.action - prev).abs().sum()) < float((far.action - prev).abs().sum()) - 0.1
 
 
+def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_the_shield():
+    dyn = PointDynamics(_target([0.3, -0.5]))
+    prev = torch.tensor([[0.9, 0.4], [-0.2, 0.0]])
+    raw = _plan(dyn, _cfg(), batch=2, prev_action=prev)
+    held = _plan(dyn, _cfg(action_smoothing=(0.6, 0.6)), batch=2, prev_action=prev)
+    assert torch.equal(raw.trace.plan, held.trace.plan)  # the plan is the same, only its execution
+    assert torch.allclose(held.action, prev + 0.4 * (raw.action - prev), atol=1e-6)
+    steer = _plan(dyn, _cfg(action_smoothing=(0.0, 0.8)), batch=2, prev_action=prev)
+    assert torch.allclose(steer.action[:, 0], raw.action[:, 0])
+    assert torch.allclose(steer.action[:, 1], prev[:, 1] + 0.2 * (raw.action[:, 1] - prev[:, 1]), atol=1e-6)
+    # the rule shield's action is executed as the rule expert gives it
+    costly = PointDynamics(lambda p, a: a[..., 0], cost_fn=lambda p, a: 1.0 + a[..., 0] ** 2)
+    obs = torch.stack([torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=y)).float() for y in (0.0, 4.0)])
+    rule = RuleExpert()
+    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6))
+    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
+    assert torch.allclose(shield.action, rule(obs).float().clamp(-1, 1))
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
         (dict(infeasible_action="brake"), "infeasible_action"),
         (dict(comfort_weight=-1.0), "comfort_weight"),
         (dict(comfort_action_weights=(0.2,)), "comfort_action_weights"),
+        (dict(action_smoothing=(0.5, 1.0)), "action_smoothing"),
+        (dict(action_smoothing=(0.5,)), "action_smoothing"),
+        (dict(shield_budget=-1.0), "shield_budget"),
     ],
 )
 def test_shield_and_comfort_settings_are_validated(bad, match):

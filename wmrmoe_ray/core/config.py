@@ -251,12 +251,15 @@ PRESETS: dict[str, dict[str, Any]] = {
             # (crash audit in docs/TRAINING.md: 1.48 predicted vs 8.1 realised with d_H = 1.5)
             "cost_budget": 0.75,
             # the rule expert acts when the chosen plan is predicted infeasible (the paper's rule
-            # "safety shield"; docs/PLANNER.md), and the planner prices the comfort cost of the change
-            # its next action makes. Eval-only variants of the previous cpu checkpoint on seed bank 1,
-            # 48 medium episodes: SR 93.8 -> 100 %, AER 66.7 -> 68.2 (docs/TRAINING.md)
+            # "safety shield"), the planner prices the comfort cost of the change its next action
+            # makes, and the executed action is held halfway toward the previous one (docs/PLANNER.md).
+            # Eval-only variants of the previous cpu checkpoint, seed bank 1, 48 episodes each:
+            # medium SR 93.8 -> 100 %, AER 66.7 -> 72.5; low 93.8 -> 97.9 %, 127.7 -> 143.6
+            # (docs/TRAINING.md)
             "infeasible_action": "rule",
             "comfort_weight": 1.0,
             "comfort_steps": 1,
+            "action_smoothing": [0.5, 0.5],
         },
         "router": {"hidden": 32},
         # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training

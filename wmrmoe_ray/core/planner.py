@@ -120,6 +120,9 @@ class PlannerConfig:
     # lowest-cost candidate) or the rule expert's g(o_t) on the real observation ("rule": a shield)
     infeasible_action: Literal["lowest_cost", "rule"] = "lowest_cost"
     shield_budget: float = 0.0  # "rule" acts when the chosen plan's C > shield_budget (0: d_H)
+    # first-order hold on the executed action (not on the shield's), per action dimension
+    # (acceleration, steering): a = a_prev + (1 - s) * (a_plan - a_prev)
+    action_smoothing: tuple[float, float] = (0.0, 0.0)
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -149,6 +152,13 @@ class PlannerConfig:
         check_range("planner.comfort_weight", self.comfort_weight, 0.0, 100.0)
         check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
         check_range("planner.shield_budget", self.shield_budget, 0.0)
+        if len(self.action_smoothing) != 2 or not all(
+            0.0 <= float(s) < 1.0 for s in self.action_smoothing
+        ):
+            raise ConfigError(
+                f"planner.action_smoothing={self.action_smoothing!r}: give one hold factor in [0, 1) "
+                "per action dimension (acceleration, steering), e.g. [0.5, 0.5]; [0, 0] is off."
+            )
         if len(self.comfort_action_weights) != 2 or min(self.comfort_action_weights) < 0.0:
             raise ConfigError(
                 f"planner.comfort_action_weights={self.comfort_action_weights!r}: give two weights "
@@ -551,6 +561,10 @@ def plan(
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
     plan_feasible = plan_c <= cfg.cost_budget
     action = plan_seq[:, 0]
+    if any(float(s) > 0.0 for s in cfg.action_smoothing) and prev_action is not None:
+        last = prev_action.to(dev, dt)
+        hold = torch.tensor([float(s) for s in cfg.action_smoothing], device=dev, dtype=dt)
+        action = last + (1.0 - hold) * (action - last)
     shielded = torch.zeros(B, dtype=torch.bool, device=dev)
     if cfg.infeasible_action == "rule":
         assert rule is not None

@@ -21,13 +21,15 @@ class EpisodeRecorder:
 
     Metrics (README "Metrics"): return = sum of rewards, cost = sum of costs, success = no
     collision and no road departure, mean_speed = mean forward speed over steps [m/s],
-    distance = longitudinal distance travelled [m].
+    distance = longitudinal distance travelled [m]; return_effi and return_comf = the sums of the
+    reward's two terms r_effi and r_comf before their weights w_e, w_c (comfort <= 0).
     """
 
     def __init__(self, seed: int, info: dict[str, Any]) -> None:
         self.seed, self.info = seed, info
         self.t0 = time.perf_counter()
         self.ret = self.cost = self.cost_drf = self.cost_out = self.cost_col = 0.0
+        self.ret_effi = self.ret_comf = 0.0
         self.speeds: list[float] = []
         self.crashed = self.offroad = False
         self.distance = 0.0
@@ -36,6 +38,8 @@ class EpisodeRecorder:
 
     def add(self, reward: float, step_info: dict[str, Any]) -> None:
         self.ret += reward
+        self.ret_effi += float(step_info["reward_effi"])
+        self.ret_comf += float(step_info["reward_comf"])
         self.cost += step_info["cost"]
         self.cost_drf += step_info["cost_drf"]
         self.cost_out += step_info["cost_out"]
@@ -54,6 +58,8 @@ class EpisodeRecorder:
         record: dict[str, Any] = {
             "seed": self.seed,
             "return": self.ret,
+            "return_effi": self.ret_effi,
+            "return_comf": self.ret_comf,
             "cost": self.cost,
             "cost_drf": self.cost_drf,
             "cost_out": self.cost_out,
