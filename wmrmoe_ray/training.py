@@ -37,6 +37,7 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "w_rule": ("env_runners", "planner/w_rule"),
     "uncertainty": ("env_runners", "planner/uncertainty"),
     "feasible_frac": ("env_runners", "planner/feasible_frac"),
+    "shielded": ("env_runners", "planner/shielded"),
     "planned_frac": ("env_runners", "planner/planned_frac"),
     "lambda": ("wmrmoe/lambda",),
     "wm_loss": ("learners", "default_policy", "wm/loss"),

@@ -39,7 +39,11 @@ Decisions where the paper is silent (docs/PLANNER.md):
 - ``lagrange_lambda`` enters (a) the optional terminal value ``gamma^H alive_H (v_r - lambda v_c)``
   added to R when ``terminal_value`` is on and a critic is passed (off by default, as in the
   paper, whose constraint is the H-step budget), and (b) the traced advantage
-  ``A_raw = J(plan) - mean_n J(first-iteration candidate n)`` with ``J = R - lambda C``.
+  ``A_raw = J(plan) - mean_n J(first-iteration candidate n)`` with ``J = R - lambda C``;
+- executing (all off by default, on in the cpu preset): ``infeasible_action="rule"`` executes the
+  rule expert's ``g(o_t)`` when the chosen plan's cost exceeds the budget (the paper's rule "safety
+  shield"); ``comfort_weight`` adds the env's known comfort term of the actions to R;
+  ``action_smoothing`` holds the executed action toward the previous one.
 """
 
 from __future__ import annotations
@@ -152,9 +156,7 @@ class PlannerConfig:
         check_range("planner.comfort_weight", self.comfort_weight, 0.0, 100.0)
         check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
         check_range("planner.shield_budget", self.shield_budget, 0.0)
-        if len(self.action_smoothing) != 2 or not all(
-            0.0 <= float(s) < 1.0 for s in self.action_smoothing
-        ):
+        if len(self.action_smoothing) != 2 or not all(0.0 <= float(s) < 1.0 for s in self.action_smoothing):
             raise ConfigError(
                 f"planner.action_smoothing={self.action_smoothing!r}: give one hold factor in [0, 1) "
                 "per action dimension (acceleration, steering), e.g. [0.5, 0.5]; [0, 0] is off."

@@ -9,8 +9,9 @@ H-step cost of the executed plan (``plan_cost``, what the constraint ``C <= d_H`
 the plan was feasible, the router weights, and the realised cost of the next H steps
 (``gamma_c``-discounted, up to the episode's end). Steps are grouped into *pre-crash* (within H
 steps before a collision) and *other*; the report gives, per group, the mean predicted and
-realised H-step cost, the share of steps whose plan was judged feasible, and the mean router
-weights. A world model that sees collisions coming predicts a high cost on pre-crash steps; a
+realised H-step cost, the share of steps whose plan was judged feasible, the mean router
+weights and the share of steps where the rule shield acted (``planner.infeasible_action =
+"rule"``). A world model that sees collisions coming predicts a high cost on pre-crash steps; a
 planner that crashes on plans it judged feasible is misled by the model, not by the constraint.
 No Ray; one process.
 """
@@ -55,6 +56,7 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
                     "plan_cost": float(trace["plan_cost"][0]),
                     "feasible": float(trace["plan_cost"][0]) <= d_h,
                     "feasible_frac": float(trace["feasible_frac"][0]),
+                    "shielded": float(trace["shielded"][0]) > 0.5,
                     "w": [float(x) for x in trace["router_weights"][0]],
                     "cost": float(info["cost"]),
                     "crashed": bool(info["crashed"]),
@@ -82,6 +84,7 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
             "realised_cost": float(np.mean([s["realised"] for s in sel])),
             "plan_judged_feasible": float(np.mean([s["feasible"] for s in sel])),
             "candidates_feasible": float(np.mean([s["feasible_frac"] for s in sel])),
+            "shielded": float(np.mean([s["shielded"] for s in sel])),
             "w_rl_memory_rule": [float(x) for x in np.mean([s["w"] for s in sel], axis=0)],
         }
     return {
@@ -103,14 +106,15 @@ def render(r: dict[str, Any]) -> str:
         f"{r['policy']} at {r['density']} density: {r['crashes']} collisions in {r['episodes']} episodes; "
         f"H = {r['horizon']}, d_H = {r['cost_budget']}, lambda = {r['lagrange_lambda']:.2f}",
         "| steps | n | predicted H-step cost | realised H-step cost | plan judged feasible | "
-        "candidates feasible | w rl / memory / rule |",
-        "|---|---|---|---|---|---|---|",
+        "candidates feasible | rule shield acted | w rl / memory / rule |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for g, s in r["groups"].items():
         w = " / ".join(f"{x:.2f}" for x in s["w_rl_memory_rule"])
         lines.append(
             f"| {g} | {s['steps']} | {s['predicted_cost']:.2f} | {s['realised_cost']:.2f} | "
-            f"{100 * s['plan_judged_feasible']:.0f} % | {100 * s['candidates_feasible']:.0f} % | {w} |"
+            f"{100 * s['plan_judged_feasible']:.0f} % | {100 * s['candidates_feasible']:.0f} % | "
+            f"{100 * s['shielded']:.0f} % | {w} |"
         )
     return "\n".join(lines) + "\n"
 
