@@ -272,6 +272,28 @@ def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, idx.reshape(*idx.shape, *([1] * (x.dim() - 2))).expand(shape))
 
 
+def _executed_action(
+    cfg: PlannerConfig,
+    first: torch.Tensor,
+    plan_cost: torch.Tensor,
+    prev_action: torch.Tensor | None,
+    rule: RuleExpert | None,
+    obs: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's; ``shielded`` (B,)."""
+    action = first
+    if any(cfg.action_smoothing) and prev_action is not None:
+        last = prev_action.to(first.device, first.dtype)
+        hold = torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
+        action = last + (1.0 - hold) * (action - last)
+    shielded = torch.zeros(first.shape[0], dtype=torch.bool, device=first.device)
+    if cfg.infeasible_action == "rule":
+        assert rule is not None
+        shielded = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
+        action = torch.where(shielded[:, None], rule(obs).to(first.dtype).clamp(-1.0, 1.0), action)
+    return action, shielded
+
+
 def _rollout(
     dynamics: LatentDynamics,
     state: State,
@@ -562,16 +584,7 @@ def plan(
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
     plan_feasible = plan_c <= cfg.cost_budget
-    action = plan_seq[:, 0]
-    if any(float(s) > 0.0 for s in cfg.action_smoothing) and prev_action is not None:
-        last = prev_action.to(dev, dt)
-        hold = torch.tensor([float(s) for s in cfg.action_smoothing], device=dev, dtype=dt)
-        action = last + (1.0 - hold) * (action - last)
-    shielded = torch.zeros(B, dtype=torch.bool, device=dev)
-    if cfg.infeasible_action == "rule":
-        assert rule is not None
-        shielded = plan_c > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
-        action = torch.where(shielded[:, None], rule(obs).to(dt).clamp(-1.0, 1.0), action)
+    action, shielded = _executed_action(cfg, plan_seq[:, 0], plan_c, prev_action, rule, obs)
     trace = PlanTrace(
         router_weights=weights,
         budget=budget,

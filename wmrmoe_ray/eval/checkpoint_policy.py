@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wmrmoe_ray.core.experts import EXPERT_NAMES
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
 from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
@@ -44,7 +45,9 @@ def build_agent(payload: dict[str, Any], planner: dict[str, Any] | None = None) 
     return Agent(parts, cfg), cfg, lam
 
 
-_STAT_EXPERTS = ("rl", "memory", "rule")
+# per-episode means reported as policy_<name>: the router weights, then these trace columns
+_TRACE_STATS = ("uncertainty", "feasible_frac", "shielded")
+_STAT_NAMES = tuple(f"w_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
 
 
 class CheckpointBatchPolicy:
@@ -73,7 +76,7 @@ class CheckpointBatchPolicy:
         self._gen = torch.Generator().manual_seed(seed)
         self._state: dict[str, torch.Tensor] = {}
         self._first = torch.ones(0, dtype=torch.bool)
-        self._sums = torch.zeros(0, 6, dtype=torch.float64)  # w_rl, w_memory, w_rule, U_t, feasible, shielded
+        self._sums = torch.zeros(0, len(_STAT_NAMES), dtype=torch.float64)
         self._n = torch.zeros(0, dtype=torch.float64)
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
@@ -81,7 +84,7 @@ class CheckpointBatchPolicy:
         self._gen = torch.Generator().manual_seed(self._base_seed * 1_000_003 + int(seeds[0]))
         self._state = self.agent.initial_state(k)
         self._first = torch.ones(k, dtype=torch.bool)
-        self._sums = torch.zeros(k, 6, dtype=torch.float64)
+        self._sums = torch.zeros(k, len(_STAT_NAMES), dtype=torch.float64)
         self._n = torch.zeros(k, dtype=torch.float64)
 
     def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
@@ -104,15 +107,8 @@ class CheckpointBatchPolicy:
                 self._state[n] = self._state[n].index_copy(0, idx, v)
         self._first[idx] = False
         self.last_trace = trace
-        step = torch.cat(
-            [
-                trace["router_weights"],
-                trace["uncertainty"][:, None],
-                trace["feasible_frac"][:, None],
-                trace["shielded"][:, None],
-            ],
-            dim=1,
-        ).double()
+        columns = [trace[name][:, None] for name in _TRACE_STATS]
+        step = torch.cat([trace["router_weights"], *columns], dim=1).double()
         self._sums[idx] += step
         self._n[idx] += 1.0
         out = np.zeros((k, action.shape[1]), dtype=np.float64)
@@ -121,8 +117,7 @@ class CheckpointBatchPolicy:
 
     def episode_stats(self, index: int) -> dict[str, float]:
         mean = (self._sums[index] / max(float(self._n[index]), 1.0)).tolist()
-        names = [f"w_{e}" for e in _STAT_EXPERTS] + ["uncertainty", "feasible_frac", "shielded"]
-        return dict(zip(names, mean, strict=True)) if self._n[index] > 0 else {}
+        return dict(zip(_STAT_NAMES, mean, strict=True)) if self._n[index] > 0 else {}
 
 
 class CheckpointPolicy:
