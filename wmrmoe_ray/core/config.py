@@ -257,6 +257,10 @@ PRESETS: dict[str, dict[str, Any]] = {
             # medium SR 93.8 -> 100 %, AER 66.7 -> 72.5; low 93.8 -> 97.9 %, 127.7 -> 143.6
             # (docs/TRAINING.md)
             "infeasible_action": "rule",
+            # the shield acts above C = 0.4, below d_H: eval-only on the previous cpu checkpoint,
+            # seed bank 1, collisions 1 / 2 / 6 -> 1 / 0 / 2 at low / medium (100 eps) / high
+            # (48 eps); C > 0.25 shielded more and crashed more at low (3) (docs/TRAINING.md)
+            "shield_budget": 0.4,
             "comfort_weight": 1.0,
             "comfort_steps": 1,
             "action_smoothing": [0.5, 0.5],
