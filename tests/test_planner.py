@@ -227,6 +227,11 @@ def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_
     cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6))
     shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
     assert torch.allclose(shield.action, rule(obs).float().clamp(-1, 1))
+    # ... unless shield_hold asks for the same hold on the shield's action
+    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6), shield_hold=True)
+    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
+    assert bool(shield.trace.shielded.all())
+    assert torch.allclose(shield.action, prev + 0.4 * (rule(obs).float().clamp(-1, 1) - prev), atol=1e-6)
 
 
 @pytest.mark.parametrize(

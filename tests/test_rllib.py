@@ -172,3 +172,38 @@ def test_corrupt_checkpoint_is_refused(tmp_path):
     assert rc == 2
     rc = main(["eval", "--policy", str(run / "checkpoint"), "--episodes", "1", "--out", str(tmp_path / "ev")])
     assert rc == 2
+
+
+def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
+    """Pipelined sampling: after each iteration every runner already samples its next fragment."""
+    from wmrmoe_ray.rllib.algorithm import SAMPLE_TAG, WMRMoEConfig
+
+    algo = (
+        WMRMoEConfig()
+        .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
+        # half a CPU each: the module fixture's runner holds one of the test runtime's two
+        .env_runners(
+            num_env_runners=2,
+            num_envs_per_env_runner=1,
+            rollout_fragment_length=20,
+            num_cpus_per_env_runner=0.5,
+        )
+        .training(preset="debug", overlap_sampling=True)
+        .debugging(log_level="ERROR")
+        .build_algo()
+    )
+    try:
+        manager = algo.env_runner_group._worker_manager
+        steps = []
+        for _ in range(4):
+            result = algo.train()
+            steps.append(result["wmrmoe/env_steps"])
+            assert manager.num_outstanding_async_reqs(SAMPLE_TAG) == 2  # one fragment in flight per runner
+        gained = np.diff([0, *steps])
+        assert all(g > 0 and g % 20 == 0 for g in gained), steps  # whole fragments, every iteration
+        assert result["wmrmoe/learner_updates"] > 0
+        assert 0.0 < result["wmrmoe/sampling_utilisation"] <= 1.0
+        calls = algo.env_runner_group.foreach_env_runner(lambda r: r.module.act_calls, local_env_runner=False)
+        assert len(calls) == 2 and min(calls) >= 20, calls  # both runners delivered fragments
+    finally:
+        algo.stop()

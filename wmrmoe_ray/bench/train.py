@@ -3,7 +3,12 @@
 ``wmrmoe bench train [--preset cpu] [--seconds 60] [--json]`` measures, on this machine:
 
 - env steps/s of sampling with 1 and with 2 env runners (planning from the first step, no learner
-  updates, so that the two figures compare sampling alone), and their ratio;
+  updates, so that the two figures compare sampling alone), and their ratio, in two modes:
+  ``rounds`` (every runner samples one fragment, the driver waits for all: ``wmrmoe train``'s
+  default sequential sampling) and ``pipelined`` (every runner always has one fragment request in
+  flight and is asked again as soon as it returns: ``--overlap-sampling``); per mode, the runners'
+  busy fraction (time inside ``sample()`` / (runners x wall time)) shows how much of the shortfall
+  from 2x is waiting rather than slower sampling;
 - the planner's share of sampling time (time inside ``Agent.step`` / wall time of ``sample()``);
 - learner updates/s on replayed ``B x T`` batches (local learner, this process);
 - peak resident memory of one env runner process and of the learner process;
@@ -39,8 +44,18 @@ def _config(preset: str, runners: int, method: dict[str, Any]) -> Any:
 NO_UPDATES = {"training": {"prefill_steps": 10**9, "planner_start_steps": 10**9}}
 
 
-def sampling(preset: str, runners: int, seconds: float) -> dict[str, float]:
-    """Env steps/s of sampling alone with ``runners`` env runners (the module plans every step)."""
+def sampling(preset: str, runners: int, seconds: float, mode: str = "rounds") -> dict[str, float]:
+    """Env steps/s of sampling alone with ``runners`` env runners (the module plans every step).
+
+    ``mode="rounds"``: one fragment per runner per round, the next round when all are back.
+    ``mode="pipelined"``: each runner is asked for its next fragment as soon as one returns; the
+    rate is the sum over runners of (steps returned / time from the start to its last return), so
+    fragments still in flight at the end neither count nor stretch the clock.
+    """
+    if mode not in ("rounds", "pipelined"):
+        raise ValueError(f"mode={mode!r}: choose 'rounds' or 'pipelined'")
+    from wmrmoe_ray.rllib.algorithm import wait_for_first
+
     algo = _config(preset, runners, NO_UPDATES).build_algo()
     try:
         group = algo.env_runner_group
@@ -54,21 +69,35 @@ def sampling(preset: str, runners: int, seconds: float) -> dict[str, float]:
             return dt, sum(len(e) for e in eps), r.module.act_seconds - a0, _peak_rss_mb()
 
         group.foreach_env_runner(one, local_env_runner=False)  # warm-up (env creation, first plans)
-        t0 = time.perf_counter()
         steps, act, busy, rss = 0, 0.0, 0.0, 0.0
-        while time.perf_counter() - t0 < seconds:
-            for dt, n, a, r in group.foreach_env_runner(one, local_env_runner=False):
-                steps += n
-                act += a
-                busy += dt
-                rss = max(rss, r)
-        wall = time.perf_counter() - t0
+        per_runner: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
+        t0 = time.perf_counter()
+        if mode == "rounds":
+            while time.perf_counter() - t0 < seconds:
+                for dt, n, a, r in group.foreach_env_runner(one, local_env_runner=False):
+                    steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
+            wall = time.perf_counter() - t0
+            rate = steps / wall
+        else:
+            while time.perf_counter() - t0 < seconds:
+                group.foreach_env_runner_async(one, tag="bench")  # idle runners only (one in flight each)
+                wait_for_first(group, "bench", timeout_s=1.0)
+                for rid, (dt, n, a, r) in group.fetch_ready_async_reqs(tags="bench", timeout_seconds=0.0):
+                    steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
+                    got = per_runner.setdefault(rid, [0.0, 0.0])
+                    got[0] += n
+                    got[1] = time.perf_counter() - t0
+            wall = time.perf_counter() - t0
+            group.fetch_ready_async_reqs(tags="bench", timeout_seconds=None)  # the last fragments finish
+            rate = sum(n / t for n, t in per_runner.values() if t > 0)
         return {
             "runners": runners,
+            "mode": mode,
             "env_steps": steps,
             "wall_s": wall,
-            "steps_per_s": steps / wall,
+            "steps_per_s": rate,
             "planner_share": act / busy,
+            "runner_busy_fraction": busy / (runners * wall),
             "runner_peak_rss_mb": rss,
         }
     finally:
@@ -165,40 +194,58 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="wmrmoe bench train", description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seconds", type=float, default=60.0, help="measurement time per figure")
+    p.add_argument(
+        "--mode",
+        choices=("rounds", "pipelined", "both"),
+        default="both",
+        help="sampling mode(s) to measure (default both; see the module docstring)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if args.seconds <= 0:
+        p.error(f"--seconds {args.seconds}: give a positive measurement time, e.g. 60")
+    modes = ("rounds", "pipelined") if args.mode == "both" else (args.mode,)
     import torch
 
     from wmrmoe_ray.cluster import init_ray
 
     torch.set_num_threads(1)
+    replay = replay_memory()  # first: its RSS figure needs a heap without freed memory to reuse
     ray = init_ray(None, num_cpus=3)
     try:
-        one = sampling(args.preset, 1, args.seconds)
-        two = sampling(args.preset, 2, args.seconds)
+        sampled = {}
+        for mode in modes:
+            one = sampling(args.preset, 1, args.seconds, mode)
+            two = sampling(args.preset, 2, args.seconds, mode)
+            sampled[mode] = {
+                "sampling_1_runner": one,
+                "sampling_2_runners": two,
+                "speedup_2_over_1": two["steps_per_s"] / one["steps_per_s"],
+            }
         learn = learner(args.preset, args.seconds)
     finally:
         ray.shutdown()
-    out = {
-        "preset": args.preset,
-        "sampling_1_runner": one,
-        "sampling_2_runners": two,
-        "speedup_2_over_1": two["steps_per_s"] / one["steps_per_s"],
-        "learner": learn,
-        "replay": replay_memory(),
-    }
+    out = {"preset": args.preset, "sampling": sampled, "learner": learn, "replay": replay}
+    runner_rss = max(
+        m[k]["runner_peak_rss_mb"]
+        for m in sampled.values()
+        for k in ("sampling_1_runner", "sampling_2_runners")
+    )
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(
-            f"sampling: 1 runner {one['steps_per_s']:.1f} steps/s, 2 runners {two['steps_per_s']:.1f} "
-            f"steps/s, ratio {out['speedup_2_over_1']:.2f}; planner share {one['planner_share']:.2f} / "
-            f"{two['planner_share']:.2f}"
-        )
+        for mode, m in sampled.items():
+            one, two = m["sampling_1_runner"], m["sampling_2_runners"]
+            print(
+                f"sampling ({mode}): 1 runner {one['steps_per_s']:.1f} steps/s, 2 runners "
+                f"{two['steps_per_s']:.1f} steps/s, ratio {m['speedup_2_over_1']:.2f}; planner share "
+                f"{one['planner_share']:.2f} / {two['planner_share']:.2f}; runners busy "
+                f"{one['runner_busy_fraction']:.2f} / {two['runner_busy_fraction']:.2f}"
+            )
         print(
             f"learner: {learn['updates_per_s']:.2f} updates/s of {learn['replayed_steps_per_update']} "
             f"replayed steps; peak RSS learner {learn['learner_peak_rss_mb']:.0f} MB, runner "
-            f"{one['runner_peak_rss_mb']:.0f} MB"
+            f"{runner_rss:.0f} MB"
         )
         r = out["replay"]
         print(

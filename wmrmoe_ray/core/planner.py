@@ -127,6 +127,7 @@ class PlannerConfig:
     # first-order hold on the executed action (not on the shield's), per action dimension
     # (acceleration, steering): a = a_prev + (1 - s) * (a_plan - a_prev)
     action_smoothing: tuple[float, float] = (0.0, 0.0)
+    shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -281,16 +282,22 @@ def _executed_action(
     obs: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's; ``shielded`` (B,)."""
-    action = first
-    if any(cfg.action_smoothing) and prev_action is not None:
-        last = prev_action.to(first.device, first.dtype)
-        hold = torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
-        action = last + (1.0 - hold) * (action - last)
+    held = any(cfg.action_smoothing) and prev_action is not None
+
+    def hold(a: torch.Tensor) -> torch.Tensor:
+        last = prev_action.to(first.device, first.dtype)  # type: ignore[union-attr]
+        s = torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
+        return last + (1.0 - s) * (a - last)
+
+    action = hold(first) if held else first
     shielded = torch.zeros(first.shape[0], dtype=torch.bool, device=first.device)
     if cfg.infeasible_action == "rule":
         assert rule is not None
         shielded = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
-        action = torch.where(shielded[:, None], rule(obs).to(first.dtype).clamp(-1.0, 1.0), action)
+        safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
+        if held and cfg.shield_hold:
+            safe = hold(safe)
+        action = torch.where(shielded[:, None], safe, action)
     return action, shielded
 
 

@@ -6,9 +6,11 @@ training_step:
 3. run as many learner updates as the training ratio owes (replayed steps per sampled env step);
 4. sync the weights, lambda included (a module buffer), to the env runners.
 
-With ``overlap_sampling`` the next sample is requested from the env runners *before* the learner
-updates and collected after them, so sampling and learning run at the same time; the policy that
-samples is then one iteration behind the learner.
+With ``overlap_sampling`` the env runners sample without pause: every runner has one fragment
+request in flight, an iteration takes the fragments that are ready (waiting for at least one) and
+asks their runners for the next at once, so sampling and learning run at the same time and no
+runner waits for a slower one; the policy that samples is then up to one iteration behind the
+learner (weights are synced fire-and-forget; a busy runner takes them after its fragment).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import time
 from typing import Any
 
 import numpy as np
+import ray
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.dreamerv3.utils.add_is_firsts_to_batch import AddIsFirstsToBatch
@@ -40,6 +43,26 @@ from wmrmoe_ray.rllib.learner import WMRMoETorchLearner
 from wmrmoe_ray.rllib.module import WMRMoERLModule
 from wmrmoe_ray.rllib.policy_file import save_policy
 from wmrmoe_ray.rllib.replay import SequenceReplay
+
+SAMPLE_TAG = "wmrmoe_sample"  # the tag of the pipelined sample requests (overlap_sampling)
+
+
+def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any]]:
+    return runner.sample(), runner.get_metrics()
+
+
+def wait_for_first(group: Any, tag: str, timeout_s: float) -> None:
+    """Block, without polling, until one of ``group``'s in-flight requests tagged ``tag`` is ready.
+
+    RLlib's ``fetch_ready_async_reqs`` waits for *all* in-flight requests or its timeout; a
+    pipelined loop needs the first one, and polling costs the driver CPU that the runners need on a
+    small machine. The object refs come from RLlib's actor manager (a private table: ray is pinned
+    to its minor version in constraints.txt).
+    """
+    table = group._worker_manager._in_flight_req_to_actor_id
+    refs = [ref for ref, (t, _) in table.items() if t == tag]
+    if refs:
+        ray.wait(refs, num_returns=1, timeout=timeout_s)
 
 
 class WMRMoEConfig(AlgorithmConfig):
@@ -140,7 +163,6 @@ class WMRMoE(Algorithm):
         self.stager = EpisodeStager(self.replay, method.expert.gamma_c)
         self._updates_done = 0
         self._env_steps = 0
-        self._pending: Any = None
         self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0}
         self._recent_disc_cost: list[float] = []
 
@@ -149,8 +171,7 @@ class WMRMoE(Algorithm):
         t_iter = time.perf_counter()
         cfg = self.method_cfg
         if self.config.overlap_sampling:
-            episodes, sample_s = self._collect_async()
-            self._request_async()
+            episodes, sample_s = self._collect_ready()
         else:
             t0 = time.perf_counter()
             episodes, runner_metrics = synchronous_parallel_sample(
@@ -218,22 +239,29 @@ class WMRMoE(Algorithm):
         )
 
     # -- overlapped sampling -------------------------------------------------------------
-    def _request_async(self) -> None:
-        self._pending_t0 = time.perf_counter()
-        self.env_runner_group.foreach_env_runner_async(lambda runner: (runner.sample(), runner.get_metrics()))
+    def _collect_ready(self) -> tuple[list[Any], float]:
+        """The fragments that are ready (waiting for at least one); their runners sample on at once.
 
-    def _collect_async(self) -> tuple[list[Any], float]:
-        if not getattr(self, "_pending_t0", None):
-            self._request_async()
-        results = self.env_runner_group.fetch_ready_async_reqs(timeout_seconds=None, return_obj_refs=False)
-        sample_s = time.perf_counter() - self._pending_t0
+        Every idle runner is asked for its next fragment before and after the wait (RLlib keeps at
+        most ``max_requests_in_flight_per_env_runner`` = 1 request per runner and tag, so a busy
+        runner is skipped; a restarted one is asked again on the next poll). The tag keeps these
+        apart from RLlib's own asynchronous ``set_state`` calls of the weight sync.
+        """
+        group = self.env_runner_group
+        t0 = time.perf_counter()
+        results: list[Any] = []
+        while not results:
+            group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
+            wait_for_first(group, SAMPLE_TAG, timeout_s=1.0)
+            results = group.fetch_ready_async_reqs(tags=SAMPLE_TAG, timeout_seconds=0.0)
+        group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
+        sample_s = time.perf_counter() - t0
         episodes: list[Any] = []
         runner_metrics = []
         for _, (eps, metrics) in results:
             episodes.extend(eps)
             runner_metrics.append(metrics)
-        if runner_metrics:
-            self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
+        self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
         return episodes, sample_s
 
     def _learner_lambda(self) -> float:
