@@ -130,3 +130,18 @@ def test_planner_bench_prints_the_documented_record(capsys):
         assert rec[key] > 0, key
     assert rec["batch"] == 1 and rec["threads"] == 1
     assert bench.main(["--preset", "debug", "--set", "planner.candidatez=3"]) == 2
+
+
+def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
+    from wmrmoe_ray.bench import train as train_bench
+
+    bad = (
+        (["--seconds", "0"], "--seconds"),
+        (["--mode", "async"], "--mode"),
+        (["--preset", "cpuu"], "preset"),
+    )
+    for argv, match in bad:
+        with pytest.raises(SystemExit) as exc:
+            train_bench.main(argv)
+        assert exc.value.code == 2
+        assert match in capsys.readouterr().err

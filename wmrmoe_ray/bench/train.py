@@ -205,6 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.seconds <= 0:
         p.error(f"--seconds {args.seconds}: give a positive measurement time, e.g. 60")
     modes = ("rounds", "pipelined") if args.mode == "both" else (args.mode,)
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    try:
+        MethodConfig.from_preset(args.preset)  # before Ray starts
+    except ConfigError as exc:
+        p.error(str(exc))
     import torch
 
     from wmrmoe_ray.cluster import init_ray

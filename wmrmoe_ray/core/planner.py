@@ -281,21 +281,26 @@ def _executed_action(
     rule: RuleExpert | None,
     obs: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's; ``shielded`` (B,)."""
-    held = any(cfg.action_smoothing) and prev_action is not None
+    """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's (held too
+    with ``shield_hold``); ``shielded`` (B,)."""
+    if any(cfg.action_smoothing) and prev_action is not None:
+        last = prev_action.to(first.device, first.dtype)
+        keep = 1.0 - torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
 
-    def hold(a: torch.Tensor) -> torch.Tensor:
-        last = prev_action.to(first.device, first.dtype)  # type: ignore[union-attr]
-        s = torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
-        return last + (1.0 - s) * (a - last)
+        def hold(a: torch.Tensor) -> torch.Tensor:
+            return last + keep * (a - last)
+    else:
 
-    action = hold(first) if held else first
+        def hold(a: torch.Tensor) -> torch.Tensor:
+            return a
+
+    action = hold(first)
     shielded = torch.zeros(first.shape[0], dtype=torch.bool, device=first.device)
     if cfg.infeasible_action == "rule":
         assert rule is not None
         shielded = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
         safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
-        if held and cfg.shield_hold:
+        if cfg.shield_hold:
             safe = hold(safe)
         action = torch.where(shielded[:, None], safe, action)
     return action, shielded
