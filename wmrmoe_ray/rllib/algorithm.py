@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from typing import Any
 
 import numpy as np
 import ray
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
-from ray.rllib.algorithms.dreamerv3.utils.add_is_firsts_to_batch import AddIsFirstsToBatch
 from ray.rllib.connectors.common import AddStatesFromEpisodesToBatch
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
@@ -43,6 +43,12 @@ from wmrmoe_ray.rllib.learner import WMRMoETorchLearner
 from wmrmoe_ray.rllib.module import WMRMoERLModule
 from wmrmoe_ray.rllib.policy_file import save_policy
 from wmrmoe_ray.rllib.replay import SequenceReplay
+
+with warnings.catch_warnings():
+    # Importing RLlib's dreamerv3 package builds its debugging env at import time, and gymnasium
+    # warns about that env's float64 space bounds and observations: not about our env.
+    warnings.simplefilter("ignore", UserWarning)
+    from ray.rllib.algorithms.dreamerv3.utils.add_is_firsts_to_batch import AddIsFirstsToBatch
 
 SAMPLE_TAG = "wmrmoe_sample"  # the tag of the pipelined sample requests (overlap_sampling)
 
