@@ -54,7 +54,7 @@ def sampling(preset: str, runners: int, seconds: float, mode: str = "rounds") ->
     """
     if mode not in ("rounds", "pipelined"):
         raise ValueError(f"mode={mode!r}: choose 'rounds' or 'pipelined'")
-    from wmrmoe_ray.rllib.algorithm import wait_for_first
+    from wmrmoe_ray.rllib.algorithm import fetch_first_ready
 
     algo = _config(preset, runners, NO_UPDATES).build_algo()
     try:
@@ -80,9 +80,7 @@ def sampling(preset: str, runners: int, seconds: float, mode: str = "rounds") ->
             rate = steps / wall
         else:
             while time.perf_counter() - t0 < seconds:
-                group.foreach_env_runner_async(one, tag="bench")  # idle runners only (one in flight each)
-                wait_for_first(group, "bench", timeout_s=1.0)
-                for rid, (dt, n, a, r) in group.fetch_ready_async_reqs(tags="bench", timeout_seconds=0.0):
+                for rid, (dt, n, a, r) in fetch_first_ready(group, one, "bench"):
                     steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
                     got = per_runner.setdefault(rid, [0.0, 0.0])
                     got[0] += n

@@ -124,7 +124,7 @@ class PlannerConfig:
     # lowest-cost candidate) or the rule expert's g(o_t) on the real observation ("rule": a shield)
     infeasible_action: Literal["lowest_cost", "rule"] = "lowest_cost"
     shield_budget: float = 0.0  # "rule" acts when the chosen plan's C > shield_budget (0: d_H)
-    # first-order hold on the executed action (not on the shield's), per action dimension
+    # first-order hold on the executed action (on the shield's only with shield_hold), per action dimension
     # (acceleration, steering): a = a_prev + (1 - s) * (a_plan - a_prev)
     action_smoothing: tuple[float, float] = (0.0, 0.0)
     shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)

@@ -57,18 +57,23 @@ def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any]]:
     return runner.sample(), runner.get_metrics()
 
 
-def wait_for_first(group: Any, tag: str, timeout_s: float) -> None:
-    """Block, without polling, until one of ``group``'s in-flight requests tagged ``tag`` is ready.
+def fetch_first_ready(group: Any, func: Any, tag: str, timeout_s: float = 1.0) -> list[tuple[int, Any]]:
+    """Ask every idle runner of ``group`` for ``func`` (tag ``tag``), block until one request with
+    that tag is ready, and return the ready ``(runner id, result)`` pairs (empty on a timeout).
 
-    RLlib's ``fetch_ready_async_reqs`` waits for *all* in-flight requests or its timeout; a
-    pipelined loop needs the first one, and polling costs the driver CPU that the runners need on a
-    small machine. The object refs come from RLlib's actor manager (a private table: ray is pinned
-    to its minor version in constraints.txt).
+    RLlib keeps at most ``max_requests_in_flight_per_env_runner`` = 1 request per runner and tag, so
+    a busy runner is not asked again; the tag keeps these apart from RLlib's own asynchronous
+    ``set_state`` calls of the weight sync. RLlib's ``fetch_ready_async_reqs`` waits for *all*
+    in-flight requests or its timeout, and polling costs the driver CPU that the runners need on a
+    small machine, so the first-ready wait reads the refs from RLlib's actor manager (a private
+    table: ray is pinned to its minor version in constraints.txt).
     """
+    group.foreach_env_runner_async(func, tag=tag)
     table = group._worker_manager._in_flight_req_to_actor_id
     refs = [ref for ref, (t, _) in table.items() if t == tag]
     if refs:
         ray.wait(refs, num_returns=1, timeout=timeout_s)
+    return group.fetch_ready_async_reqs(tags=tag, timeout_seconds=0.0)
 
 
 class WMRMoEConfig(AlgorithmConfig):
@@ -248,18 +253,14 @@ class WMRMoE(Algorithm):
     def _collect_ready(self) -> tuple[list[Any], float]:
         """The fragments that are ready (waiting for at least one); their runners sample on at once.
 
-        Every idle runner is asked for its next fragment before and after the wait (RLlib keeps at
-        most ``max_requests_in_flight_per_env_runner`` = 1 request per runner and tag, so a busy
-        runner is skipped; a restarted one is asked again on the next poll). The tag keeps these
-        apart from RLlib's own asynchronous ``set_state`` calls of the weight sync.
+        Idle runners are asked before the wait (:func:`fetch_first_ready`; a restarted runner is
+        asked again on the next try) and, those that just returned, after it.
         """
         group = self.env_runner_group
         t0 = time.perf_counter()
         results: list[Any] = []
         while not results:
-            group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
-            wait_for_first(group, SAMPLE_TAG, timeout_s=1.0)
-            results = group.fetch_ready_async_reqs(tags=SAMPLE_TAG, timeout_seconds=0.0)
+            results = fetch_first_ready(group, _sample_with_metrics, SAMPLE_TAG)
         group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
         sample_s = time.perf_counter() - t0
         episodes: list[Any] = []
