@@ -261,6 +261,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             # seed bank 1, collisions 1 / 2 / 6 -> 1 / 0 / 2 at low / medium (100 eps) / high
             # (48 eps); C > 0.25 shielded more and crashed more at low (3) (docs/TRAINING.md)
             "shield_budget": 0.4,
+            # the 1 s horizon is myopic about speed: the known efficiency value of the decoded final
+            # speed held 5 more steps; the shield also acts when the rule expert brakes below
+            # -0.6 (-3 m/s^2) on the real observation (docs/TRAINING.md "Speed value")
+            "speed_value_steps": 5,
+            "shield_brake": 0.6,
             "comfort_weight": 1.0,
             "comfort_steps": 1,
             "action_smoothing": [0.5, 0.5],

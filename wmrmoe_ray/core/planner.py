@@ -70,7 +70,7 @@ from wmrmoe_ray.core.experts import (
     rl_actions,
 )
 from wmrmoe_ray.core.gmm import GMM, entropy_kl, fit_em, init_kmeanspp, standard_normal
-from wmrmoe_ray.core.layout import ACTION_DIM
+from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT, EGO_FEATURES
 from wmrmoe_ray.core.protocols import LatentActor, LatentDynamics, State, expand_state
 from wmrmoe_ray.core.router import (
     Router,
@@ -82,6 +82,8 @@ from wmrmoe_ray.core.router import (
 )
 from wmrmoe_ray.core.rule_expert import RuleExpert
 from wmrmoe_ray.core.strict_config import ConfigError, check_range
+
+VX = EGO_FEATURES.index("vx")  # the ego's longitudinal speed in the observation
 
 Critic = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 """``feat (..., F) -> (v_r (...), v_c (...))``: reward and cost values for the terminal value."""
@@ -127,7 +129,14 @@ class PlannerConfig:
     # first-order hold on the executed action (on the shield's only with shield_hold), per action dimension
     # (acceleration, steering): a = a_prev + (1 - s) * (a_plan - a_prev)
     action_smoothing: tuple[float, float] = (0.0, 0.0)
+    shield_brake: float = 0.0  # "rule" acts too when its own acceleration is below -shield_brake (0: off)
     shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)
+    # known efficiency value at the horizon (docs/PLANNER.md): R += gamma^H alive_H
+    # sum_{j<K} gamma^j r_effi(v_H), the env's efficiency reward of the decoded final speed held for
+    # K = speed_value_steps more steps (0: off)
+    speed_value_steps: int = 0
+    speed_value_cost: float = 0.0  # the value fades linearly to 0 at this predicted C (0: no fading)
+    speed_value_range: tuple[float, float] = (10.0, 30.0)  # [v_min, v_max]: the env's reward.speed_range
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -157,6 +166,15 @@ class PlannerConfig:
         check_range("planner.comfort_weight", self.comfort_weight, 0.0, 100.0)
         check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
         check_range("planner.shield_budget", self.shield_budget, 0.0)
+        check_range("planner.shield_brake", self.shield_brake, 0.0, 1.0)
+        check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
+        check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
+        lo, hi = (float(v) for v in self.speed_value_range)
+        if not 0.0 <= lo < hi:
+            raise ConfigError(
+                f"planner.speed_value_range={self.speed_value_range!r}: give [v_min, v_max] with "
+                "0 <= v_min < v_max, the env's reward.speed_range, e.g. [10, 30]"
+            )
         if len(self.action_smoothing) != 2 or not all(0.0 <= float(s) < 1.0 for s in self.action_smoothing):
             raise ConfigError(
                 f"planner.action_smoothing={self.action_smoothing!r}: give one hold factor in [0, 1) "
@@ -300,10 +318,21 @@ def _executed_action(
         assert rule is not None
         shielded = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
         safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
+        if cfg.shield_brake > 0.0:  # the rule expert brakes hard on the real observation: trust it
+            shielded = shielded | (safe[:, 0] < -cfg.shield_brake)
         if cfg.shield_hold:
             safe = hold(safe)
         action = torch.where(shielded[:, None], safe, action)
     return action, shielded
+
+
+def _speed_value(cfg: PlannerConfig, obs: torch.Tensor) -> torch.Tensor:
+    """``sum_{j<K} gamma^j r_effi(v)`` of the ego speed ``v`` in normalised observations (..., D)."""
+    off, scale = DEFAULT_LAYOUT.offsets_scales()
+    vx = obs[..., VX] * float(scale[VX]) + float(off[VX])
+    v_lo, v_hi = cfg.speed_value_range
+    r_effi = (2.0 * (vx - v_lo) / (v_hi - v_lo) - 1.0).clamp(-1.0, 1.0)
+    return r_effi * sum(cfg.gamma**j for j in range(cfg.speed_value_steps))
 
 
 def _rollout(
@@ -378,6 +407,11 @@ def _rollout(
         ret = ret + (cfg.gamma**k) * alive * pred.reward
         cost = cost + (cfg.gamma_c**k) * alive * pred.cost
         alive = alive * pred.cont
+    if cfg.speed_value_steps > 0:
+        gate = alive
+        if cfg.speed_value_cost > 0.0:  # no speed value for a plan predicted to cost speed_value_cost
+            gate = gate * (1.0 - cost / cfg.speed_value_cost).clamp(min=0.0)
+        ret = ret + (cfg.gamma**H) * gate * _speed_value(cfg, dynamics.decode(feat))
     if cfg.terminal_value and critic is not None:
         v_r, v_c = critic(feat)
         ret = ret + (cfg.gamma**H) * alive * (v_r - lagrange_lambda * v_c)
