@@ -234,6 +234,66 @@ def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_
     assert torch.allclose(shield.action, prev + 0.4 * (rule(obs).float().clamp(-1, 1) - prev), atol=1e-6)
 
 
+class SpeedDynamics(PointDynamics):
+    """PointDynamics whose decoded ego speed is ``20 + 20 * clamp(p_x, -1, 1)`` m/s (norm = p_x)."""
+
+    def decode(self, feat):
+        out = torch.zeros(*feat.shape[:-1], DEFAULT_LAYOUT.obs_dim)
+        out[..., 2] = feat[..., 0].clamp(-1.0, 1.0)  # ego vx, normalised by (v - 20) / 20
+        return out
+
+
+def _speed_obs(v):
+    return torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_v=v)).float()
+
+
+@pytest.mark.parametrize("v, r_effi", [(30.0, 1.0), (35.0, 1.0), (20.0, 0.0), (10.0, -1.0), (15.0, -0.5)])
+def test_speed_value_is_the_known_efficiency_of_the_decoded_final_speed(v, r_effi):
+    # zero model reward, a constant decoded speed: R = gamma^H sum_{j<K} gamma^j r_effi(v), r_effi
+    # the env's efficiency reward on reward.speed_range = [10, 30]
+    dyn = PointDynamics(lambda p, a: torch.zeros_like(a[..., 0]), decoded=_speed_obs(v))
+    res = _plan(dyn, _cfg(gamma=0.9, iterations=1, speed_value_steps=4))
+    expected = 0.9**5 * r_effi * sum(0.9**j for j in range(4))
+    assert torch.allclose(res.trace.plan_return, torch.tensor([expected]), atol=1e-5)
+    # it fades linearly with the plan's predicted cost: C = 5 * 0.04 = 0.2 of speed_value_cost 0.4
+    costly = PointDynamics(
+        lambda p, a: torch.zeros_like(a[..., 0]),
+        cost_fn=lambda p, a: torch.full_like(a[..., 0], 0.04),
+        decoded=_speed_obs(v),
+    )
+    faded = _plan(costly, _cfg(gamma=0.9, iterations=1, speed_value_steps=4, speed_value_cost=0.4))
+    assert torch.allclose(faded.trace.plan_return, torch.tensor([0.5 * expected]), atol=1e-5)
+    off = _plan(dyn, _cfg(gamma=0.9, iterations=1))
+    assert torch.allclose(off.trace.plan_return, torch.zeros(1)) and dyn.decode_calls == 2
+
+
+def test_speed_value_makes_a_reward_blind_planner_accelerate():
+    # the model's reward says nothing about speed; the decoded speed grows with sum_k a_k[0]
+    dyn = SpeedDynamics(lambda p, a: torch.zeros_like(a[..., 0]), gain=0.1)
+    on = _plan(dyn, _cfg(speed_value_steps=10), batch=4)
+    assert bool((on.trace.plan[..., 0].mean(-1) > 0.5).all()), on.trace.plan[..., 0]
+    off = _plan(dyn, _cfg(), batch=4)
+    assert float(off.trace.plan[..., 0].mean()) < 0.3
+
+
+def test_shield_brake_lets_the_rule_expert_act_when_it_brakes_hard_on_the_real_observation():
+    # every plan is feasible (no cost); the rule expert brakes hard behind a close, slower leader
+    dyn = PointDynamics(lambda p, a: a[..., 0])
+    rule = RuleExpert()
+    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
+    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
+    obs = torch.stack([close, free])
+    brake = rule(obs).float().clamp(-1, 1)
+    assert float(brake[0, 0]) < -0.6 < float(brake[1, 0])
+    cfg = _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6)
+    res = _plan(dyn, cfg, batch=2, obs=obs, rule=rule)
+    assert res.trace.shielded.tolist() == [True, False] and bool(res.trace.plan_feasible.all())
+    assert torch.allclose(res.action[0], brake[0])
+    assert torch.equal(res.action[1], res.trace.plan[1, 0])
+    plain = _plan(dyn, _cfg(infeasible_action="rule", cost_budget=1.0), batch=2, obs=obs, rule=rule)
+    assert not bool(plain.trace.shielded.any())
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
@@ -243,6 +303,10 @@ def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_
         (dict(action_smoothing=(0.5, 1.0)), "action_smoothing"),
         (dict(action_smoothing=(0.5,)), "action_smoothing"),
         (dict(shield_budget=-1.0), "shield_budget"),
+        (dict(shield_brake=1.5), "shield_brake"),
+        (dict(speed_value_steps=-1), "speed_value_steps"),
+        (dict(speed_value_cost=-0.1), "speed_value_cost"),
+        (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),
     ],
 )
 def test_shield_and_comfort_settings_are_validated(bad, match):

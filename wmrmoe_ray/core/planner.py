@@ -43,7 +43,9 @@ Decisions where the paper is silent (docs/PLANNER.md):
 - executing (all off by default, on in the cpu preset): ``infeasible_action="rule"`` executes the
   rule expert's ``g(o_t)`` when the chosen plan's cost exceeds the budget (the paper's rule "safety
   shield"); ``comfort_weight`` adds the env's known comfort term of the actions to R;
-  ``action_smoothing`` holds the executed action toward the previous one.
+  ``action_smoothing`` holds the executed action toward the previous one; ``shield_brake`` lets the
+  shield act when the rule expert brakes hard; ``speed_value_steps`` adds the env's known efficiency
+  reward of the decoded final speed at the horizon.
 """
 
 from __future__ import annotations
