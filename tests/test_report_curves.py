@@ -70,9 +70,19 @@ def test_curves_command_writes_its_table_and_plot(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 1000
 
 
-def write_eval(d, policy, seed_bank=0):
+def write_eval(d, policy, seed_bank=0, shift=0.0):
     d.mkdir()
-    recs = [{**r, "policy": policy} for r in records()]
+    recs = [
+        {
+            **r,
+            "policy": policy,
+            "seed": i % 5,
+            "return": r["return"] + shift * (i % 5),
+            "return_effi": 1.0,
+            "return_comf": -2.0,
+        }
+        for i, r in enumerate(records())
+    ]
     pq.write_table(pa.Table.from_pylist(recs), d / "episodes.parquet")
     (d / "run.json").write_text(
         json.dumps({"seed_bank": seed_bank, "seeds": [0, 4], "episodes_per_density": 5})
@@ -87,6 +97,16 @@ def test_compare_puts_evaluations_in_one_table_and_refuses_other_seeds(tmp_path)
     assert rows[0][1]["high"]["SR"]["mean"] == pytest.approx(80.0)
     assert compare_main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "t.md")]) == 0
     assert "| idm-mobil | 100.0 ± 0.0 |" in (tmp_path / "t.md").read_text()
+    # paired by seed: b's return is a's plus 0, 1, 2, 3, 4 on seeds 0..4 -> mean 2, se std/sqrt(5)
+    write_eval(tmp_path / "s", "shifted", shift=1.0)
+    rows, _ = compare_rows([tmp_path / "a", tmp_path / "s"])
+    assert "paired_aer_diff" not in rows[0][1]["low"]
+    p = rows[1][1]["high"]["paired_aer_diff"]
+    assert p["episodes"] == 5 and p["mean"] == pytest.approx(2.0)
+    assert p["se"] == pytest.approx(np.std([0, 1, 2, 3, 4], ddof=1) / math.sqrt(5))
+    assert rows[1][1]["low"]["return_comf"] == pytest.approx(-2.0)
+    assert compare_main([str(tmp_path / "a"), str(tmp_path / "s"), "--out", str(tmp_path / "p.md")]) == 0
+    assert "| 1.0 | -2.0 | +2.0 ± 0.7 (5 seeds) |" in (tmp_path / "p.md").read_text()
     write_eval(tmp_path / "c", "idm-mobil", seed_bank=1)
     with pytest.raises(ReportError, match="same seed bank"):
         compare_rows([tmp_path / "a", tmp_path / "c"])

@@ -11,7 +11,10 @@ Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table.
 
 ``wmrmoe report compare EVAL_DIR... [--out FILE]``: one table, the paper's layout, of several
 ``wmrmoe eval`` outputs, each recomputed from its ``episodes.parquet`` (same harness, same seeds:
-``run.json`` is checked so that every row ran the same seed bank and episode count).
+``run.json`` is checked so that every row ran the same seed bank and episode count). A second
+table splits each row's return into efficiency and comfort and gives its AER minus the first
+row's, paired by seed (the same traffic), with the standard error of that difference: the
+between-seed spread of AER (about 50 at medium density) hides differences that pairing shows.
 """
 
 from __future__ import annotations
@@ -150,6 +153,7 @@ def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, A
 
     out = []
     ref: dict[str, Any] | None = None
+    ref_records: list[dict[str, Any]] | None = None
     for d in eval_dirs:
         path = d / "episodes.parquet"
         if not path.is_file():
@@ -173,11 +177,37 @@ def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, A
                 f"{d}: ran {key}, but {eval_dirs[0]} ran {ref}; compare evaluations of the same "
                 "seed bank and episode count."
             )
-        out.append((" / ".join(policies), summarise(records)))
+        summary = summarise(records)
+        paired = _paired(records, ref_records) if ref_records is not None else {}
+        ref_records = records if ref_records is None else ref_records
+        for level, entry in summary.items():
+            rows = [r for r in records if str(r["density_level"]) == level]
+            for name in ("return_effi", "return_comf"):
+                vals = [float(r[name]) for r in rows if r.get(name) is not None]
+                entry[name] = float(np.mean(vals)) if vals else float("nan")
+            if level in paired:
+                entry["paired_aer_diff"] = paired[level]
+        out.append((" / ".join(policies), summary))
     names = [n for n, _ in out]
     if len(set(names)) < len(names):  # the same policy twice: tell the rows apart by directory
         out = [(f"{n} ({d.name})", s) for (n, s), d in zip(out, eval_dirs, strict=True)]
     return out, ref or {}
+
+
+def _paired(records: Sequence[dict[str, Any]], ref: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per density: mean and standard error of ``return - ref return`` over the seeds both ran."""
+    ref_return = {(str(r["density_level"]), int(r["seed"])): float(r["return"]) for r in ref if "seed" in r}
+    diffs: dict[str, list[float]] = {}
+    for r in records:
+        key = (str(r["density_level"]), int(r["seed"])) if "seed" in r else None
+        if key in ref_return:
+            diffs.setdefault(key[0], []).append(float(r["return"]) - ref_return[key])
+    out = {}
+    for level, d in diffs.items():
+        x = np.array(d)
+        se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+        out[level] = {"mean": float(x.mean()), "se": se, "episodes": len(x)}
+    return out
 
 
 def compare_markdown(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
@@ -186,14 +216,18 @@ def compare_markdown(rows: Sequence[tuple[str, dict[str, Any]]]) -> str:
     lines = [
         paper_table(rows),
         "",
-        "| Algorithm | Density | Episodes | AS (m/s) | ATD (m) | crashes | departures |",
+        "| Algorithm | Density | Episodes | AS (m/s) | ATD (m) | crashes | departures | efficiency | "
+        "comfort | AER minus the first row's (paired by seed) |",
     ]
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for name, s in rows:
         for lv, e in s.items():
+            p = e.get("paired_aer_diff")
+            diff = f"{p['mean']:+.1f} ± {p['se']:.1f} ({p['episodes']} seeds)" if p else "-"
             lines.append(
                 f"| {name} | {lv} | {e['episodes']} | {e['AS']['mean']:.1f} ± {e['AS']['std']:.1f} | "
-                f"{e['ATD']['mean']:.1f} ± {e['ATD']['std']:.1f} | {e['crashes']} | {e['departures']} |"
+                f"{e['ATD']['mean']:.1f} ± {e['ATD']['std']:.1f} | {e['crashes']} | {e['departures']} | "
+                f"{e['return_effi']:.1f} | {e['return_comf']:.1f} | {diff} |"
             )
     return "\n".join(lines) + "\n"
 
