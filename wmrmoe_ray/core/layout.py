@@ -95,6 +95,14 @@ class Layout:
 DEFAULT_LAYOUT = Layout()
 
 
+def efficiency_reward(speed: Any, speed_range: tuple[float, float]) -> Any:
+    """The env's ``r_effi = clip(2 (v - v_min) / (v_max - v_min) - 1, -1, 1)`` of a forward speed
+    (a float, a numpy array or a torch tensor), on ``speed_range = (v_min, v_max)``."""
+    v_min, v_max = speed_range
+    r = 2.0 * (speed - v_min) / (v_max - v_min) - 1.0
+    return r.clamp(-1.0, 1.0) if hasattr(r, "clamp") else np.clip(r, -1.0, 1.0)
+
+
 def present(neighbour_cos: Any, neighbour_sin: Any) -> Any:
     """Presence of a neighbour slot from its (normalised) heading features."""
     return neighbour_cos * neighbour_cos + neighbour_sin * neighbour_sin > 0.5

@@ -72,7 +72,7 @@ from wmrmoe_ray.core.experts import (
     rl_actions,
 )
 from wmrmoe_ray.core.gmm import GMM, entropy_kl, fit_em, init_kmeanspp, standard_normal
-from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT, EGO_FEATURES
+from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT, EGO_FEATURES, efficiency_reward
 from wmrmoe_ray.core.protocols import LatentActor, LatentDynamics, State, expand_state
 from wmrmoe_ray.core.router import (
     Router,
@@ -86,6 +86,7 @@ from wmrmoe_ray.core.rule_expert import RuleExpert
 from wmrmoe_ray.core.strict_config import ConfigError, check_range
 
 VX = EGO_FEATURES.index("vx")  # the ego's longitudinal speed in the observation
+_VX_OFFSET, _VX_SCALE = (float(a[VX]) for a in DEFAULT_LAYOUT.offsets_scales())  # its normalisation
 
 Critic = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 """``feat (..., F) -> (v_r (...), v_c (...))``: reward and cost values for the terminal value."""
@@ -330,10 +331,7 @@ def _executed_action(
 
 def _speed_value(cfg: PlannerConfig, obs: torch.Tensor) -> torch.Tensor:
     """``sum_{j<K} gamma^j r_effi(v)`` of the ego speed ``v`` in normalised observations (..., D)."""
-    off, scale = DEFAULT_LAYOUT.offsets_scales()
-    vx = obs[..., VX] * float(scale[VX]) + float(off[VX])
-    v_lo, v_hi = cfg.speed_value_range
-    r_effi = (2.0 * (vx - v_lo) / (v_hi - v_lo) - 1.0).clamp(-1.0, 1.0)
+    r_effi = efficiency_reward(obs[..., VX] * _VX_SCALE + _VX_OFFSET, cfg.speed_value_range)
     return r_effi * sum(cfg.gamma**j for j in range(cfg.speed_value_steps))
 
 

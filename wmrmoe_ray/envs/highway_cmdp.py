@@ -27,6 +27,7 @@ from highway_env.envs.common.action import action_factory
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.vehicle.kinematics import Vehicle
 
+from wmrmoe_ray.core.layout import efficiency_reward
 from wmrmoe_ray.envs import fast
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor, density_label
 from wmrmoe_ray.envs.observation import normalise, raw_observation
@@ -176,8 +177,7 @@ class HighwayCMDPEnv(HighwayEnv):
 
         # Reward (eqs. reward_total, reward_effi, reward_comfort); forward speed, not |v|.
         forward_speed = scene.ego_speed * np.cos(scene.ego_heading)
-        v_min, v_max = cfg.reward.speed_range
-        r_effi = float(np.clip(2.0 * (forward_speed - v_min) / (v_max - v_min) - 1.0, -1.0, 1.0))
+        r_effi = float(efficiency_reward(forward_speed, cfg.reward.speed_range))
         da, ds = np.abs(a - self._prev_action)
         r_comf = -(cfg.reward.w_a * da + cfg.reward.w_s * ds)
         reward = float(cfg.reward.w_e * r_effi + cfg.reward.w_c * r_comf)

@@ -178,8 +178,9 @@ def compare_rows(eval_dirs: Sequence[Path]) -> tuple[list[tuple[str, dict[str, A
                 "seed bank and episode count."
             )
         summary = summarise(records)
-        paired = _paired(records, ref_records) if ref_records is not None else {}
-        ref_records = records if ref_records is None else ref_records
+        if ref_records is None:
+            ref_records = records
+        paired = _paired(records, ref_records) if records is not ref_records else {}
         for level, entry in summary.items():
             rows = [r for r in records if str(r["density_level"]) == level]
             for name in ("return_effi", "return_comf"):
