@@ -33,8 +33,18 @@ def learner_module(algo):
 
 @pytest.fixture(scope="module")
 def trained(ray_local):
-    # lambda starts away from 0 and moves fast, so that a stale copy on the runner would show
-    algo = build({"lagrange": {"init": 0.5, "lr": 1.0}})
+    # lambda starts away from 0 and moves fast, so that a stale copy on the runner would show;
+    # the planner acts after the shortest prefill (one sequence) and four sequences are replayed
+    # per update, so that the last update's batch holds planned steps and logs the router's loss
+    # (a batch drawn from prefill steps alone logs no router/ metrics; with the debug preset's
+    # 16-step prefill and two sequences that happened by chance in CI)
+    algo = build(
+        {
+            "lagrange": {"init": 0.5, "lr": 1.0},
+            "world_model": {"batch_size": 4},
+            "training": {"prefill_steps": 8, "planner_start_steps": 8, "router_start_steps": 8},
+        }
+    )
     results = [algo.train() for _ in range(2)]
     yield algo, results
     algo.stop()
