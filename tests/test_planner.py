@@ -294,6 +294,42 @@ def test_shield_brake_lets_the_rule_expert_act_when_it_brakes_hard_on_the_real_o
     assert not bool(plain.trace.shielded.any())
 
 
+def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
+    # env 0 triggers the brake shield on the first decision only, env 1 never
+    dyn = PointDynamics(lambda p, a: a[..., 0])
+    rule = RuleExpert()
+    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
+    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
+    cfg = _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
+    res = _plan(dyn, cfg, batch=2, obs=torch.stack([close, free]), rule=rule)
+    assert res.trace.shielded.tolist() == [True, False] and res.trace.shield_left.tolist() == [2, 0]
+    left, shielded = res.trace.shield_left, []
+    both_free = torch.stack([free, free])
+    for _ in range(3):  # no trigger any more: on for two more steps, then the plan again
+        res = _plan(dyn, cfg, batch=2, obs=both_free, rule=rule, shield_left=left)
+        left = res.trace.shield_left
+        shielded.append(res.trace.shielded.tolist())
+        if res.trace.shielded[0]:
+            assert torch.allclose(res.action[0], rule(both_free)[0].float().clamp(-1, 1))
+        else:
+            assert torch.equal(res.action[0], res.trace.plan[0, 0])
+    assert shielded == [[True, False], [True, False], [False, False]]
+    # a new trigger restarts the count; without dwell nothing is carried
+    again = _plan(
+        dyn, cfg, batch=2, obs=torch.stack([close, free]), rule=rule, shield_left=torch.tensor([1, 0])
+    )
+    assert again.trace.shield_left.tolist() == [2, 0]
+    plain = _plan(
+        dyn,
+        _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6),
+        batch=2,
+        obs=both_free,
+        rule=rule,
+        shield_left=torch.tensor([5, 5]),
+    )
+    assert not bool(plain.trace.shielded.any()) and plain.trace.shield_left.tolist() == [0, 0]
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
@@ -304,6 +340,7 @@ def test_shield_brake_lets_the_rule_expert_act_when_it_brakes_hard_on_the_real_o
         (dict(action_smoothing=(0.5,)), "action_smoothing"),
         (dict(shield_budget=-1.0), "shield_budget"),
         (dict(shield_brake=1.5), "shield_brake"),
+        (dict(shield_dwell=-1), "shield_dwell"),
         (dict(speed_value_steps=-1), "speed_value_steps"),
         (dict(speed_value_cost=-0.1), "speed_value_cost"),
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -145,3 +146,47 @@ def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
             train_bench.main(argv)
         assert exc.value.code == 2
         assert match in capsys.readouterr().err
+
+
+def test_the_agent_carries_the_shield_dwell_across_steps_and_resets_it_with_the_episode():
+    from wmrmoe_ray.core.agent import Agent
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+
+    from .conftest import make_obs
+
+    # only the brake trigger can act (d_H too high for the cost trigger): env 0 has a close, slower
+    # leader (the rule expert brakes hard), env 1 a free road
+    cfg = MethodConfig.from_preset(
+        "debug",
+        {
+            "planner": {
+                "infeasible_action": "rule",
+                "cost_budget": 1e9,
+                "shield_brake": 0.6,
+                "shield_dwell": 3,
+            }
+        },
+    )
+    torch.manual_seed(0)
+    agent = Agent(build_parts(cfg), cfg)
+    close = make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])
+    free = make_obs(DEFAULT_LAYOUT, ego_y=4.0)
+    gen = torch.Generator().manual_seed(0)
+
+    def step(state, obs, first):
+        obs = torch.tensor(np.stack(obs)).float()
+        return agent.step(state, obs, torch.tensor(first), lagrange_lambda=0.0, generator=gen)
+
+    state = agent.initial_state(2)
+    assert state["shield_left"].tolist() == [0.0, 0.0]
+    _, state, trace = step(state, [close, free], [1.0, 1.0])
+    assert trace["shielded"].tolist() == [1.0, 0.0] and state["shield_left"].tolist() == [3.0, 0.0]
+    for left in (2.0, 1.0, 0.0):  # free road for both: env 0 stays shielded three more steps
+        _, state, trace = step(state, [free, free], [0.0, 0.0])
+        assert trace["shielded"].tolist() == [1.0, 0.0] and state["shield_left"].tolist() == [left, 0.0]
+    _, state, trace = step(state, [free, free], [0.0, 0.0])
+    assert trace["shielded"].tolist() == [0.0, 0.0]
+    # an episode start clears what was carried over
+    state["shield_left"] = torch.tensor([2.0, 2.0])
+    _, _, trace = step(state, [free, free], [1.0, 0.0])
+    assert trace["shielded"].tolist() == [0.0, 1.0]

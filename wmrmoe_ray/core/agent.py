@@ -79,6 +79,8 @@ class Agent:
             "burst_left": torch.zeros(batch, device=self.device),
             "burst_action": torch.zeros(batch, pc.action_dim, device=self.device),
             "aggressive": torch.zeros(batch, device=self.device),
+            # steps the rule shield stays on (planner.shield_dwell)
+            "shield_left": torch.zeros(batch, device=self.device),
         }
         state.update({f"mem_{k}": v.clone() for k, v in memory.as_dict().items()})
         state["mem_valid"] = state["mem_valid"].float()
@@ -109,6 +111,7 @@ class Agent:
         ).reset(first)
 
         trace = {k: torch.zeros(B, *shape, device=self.device) for k, shape in TRACE_COLUMNS.items()}
+        shield_left = torch.zeros_like(state["shield_left"])  # only the planner's shield dwells
         if mode == "plan":
             result = plan(
                 wm,
@@ -123,8 +126,10 @@ class Agent:
                 lagrange_lambda=float(lagrange_lambda),
                 critic=parts.expert.values if self.cfg.planner.terminal_value else None,
                 prev_action=state["prev_action"] * (~first)[:, None].float(),  # env: zeros at reset
+                shield_left=state["shield_left"] * (~first).float(),
             )
             action, memory, tr = result.action, result.memory, result.trace
+            shield_left = tr.shield_left.to(shield_left.dtype)
             n = tr.candidate_expert.shape[1]
             trace.update(
                 planned=torch.ones(B, device=self.device),
@@ -164,6 +169,7 @@ class Agent:
             "burst_left": state["burst_left"],
             "burst_action": state["burst_action"],
             "aggressive": state["aggressive"],
+            "shield_left": shield_left,
         }
         if mode == "explore":
             next_state.update(extra)

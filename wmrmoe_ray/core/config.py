@@ -266,6 +266,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             # -0.6 (-3 m/s^2) on the real observation (docs/TRAINING.md "Speed value")
             "speed_value_steps": 5,
             "shield_brake": 0.6,
+            # the shield stays on 5 steps after its last trigger: without it the executed action
+            # chattered between plan and shield on half the steps (eval-only on the stop-12
+            # checkpoint, seed bank 1, 32 eps: comfort -12.5 / -26.1 / -31.8 -> -10.0 / -15.0 / -16.7,
+            # AER minus IDM-MOBIL's paired -14.8 / -17.0 / -20.1 -> -5.8 / -7.1 / -4.1;
+            # docs/TRAINING.md "Shield dwell")
+            "shield_dwell": 5,
             "comfort_weight": 1.0,
             "comfort_steps": 1,
             "action_smoothing": [0.5, 0.5],

@@ -134,6 +134,9 @@ class PlannerConfig:
     action_smoothing: tuple[float, float] = (0.0, 0.0)
     shield_brake: float = 0.0  # "rule" acts too when its own acceleration is below -shield_brake (0: off)
     shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)
+    # the shield stays on for this many steps after its last trigger (0: it acts only on the steps
+    # that trigger it); against chattering between plan and shield (docs/PLANNER.md "Dwell")
+    shield_dwell: int = 0
     # known efficiency value at the horizon (docs/PLANNER.md): R += gamma^H alive_H
     # sum_{j<K} gamma^j r_effi(v_H), the env's efficiency reward of the decoded final speed held for
     # K = speed_value_steps more steps (0: off)
@@ -170,6 +173,7 @@ class PlannerConfig:
         check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
         check_range("planner.shield_budget", self.shield_budget, 0.0)
         check_range("planner.shield_brake", self.shield_brake, 0.0, 1.0)
+        check_range("planner.shield_dwell", self.shield_dwell, 0, 1_000)
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
         lo, hi = (float(v) for v in self.speed_value_range)
@@ -232,6 +236,7 @@ class PlanTrace(NamedTuple):
     plan_cost: torch.Tensor  # (B,) C of the executed plan
     plan_feasible: torch.Tensor  # (B,) bool: plan_cost <= d_H
     shielded: torch.Tensor  # (B,) bool: the rule expert's action was executed (infeasible_action="rule")
+    shield_left: torch.Tensor  # (B,) long: steps the shield stays on after this one (shield_dwell)
     advantage: torch.Tensor  # (B,) A_raw = J(plan) - mean J(first-iteration candidates), J = R - lambda C
     plan: torch.Tensor  # (B, H, A): the sequence whose first action is executed
 
@@ -301,9 +306,13 @@ def _executed_action(
     prev_action: torch.Tensor | None,
     rule: RuleExpert | None,
     obs: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    shield_left: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's (held too
-    with ``shield_hold``); ``shielded`` (B,)."""
+    with ``shield_hold``); ``shielded`` (B,) and the shield's dwell steps left after this one (B,).
+
+    The shield acts where it triggers (plan cost above its budget, or the rule expert braking
+    harder than ``shield_brake``) and, with ``shield_dwell = n``, on the n steps after a trigger."""
     if any(cfg.action_smoothing) and prev_action is not None:
         last = prev_action.to(first.device, first.dtype)
         keep = 1.0 - torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
@@ -316,17 +325,26 @@ def _executed_action(
             return a
 
     action = hold(first)
-    shielded = torch.zeros(first.shape[0], dtype=torch.bool, device=first.device)
+    B = first.shape[0]
+    shielded = torch.zeros(B, dtype=torch.bool, device=first.device)
+    left = torch.zeros(B, dtype=torch.long, device=first.device)
     if cfg.infeasible_action == "rule":
         assert rule is not None
-        shielded = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
+        trigger = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
         safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
         if cfg.shield_brake > 0.0:  # the rule expert brakes hard on the real observation: trust it
-            shielded = shielded | (safe[:, 0] < -cfg.shield_brake)
+            trigger = trigger | (safe[:, 0] < -cfg.shield_brake)
+        shielded = trigger
+        if cfg.shield_dwell > 0 and shield_left is not None:
+            before = shield_left.to(first.device).long().reshape(B)
+            shielded = trigger | (before > 0)
+            left = torch.where(trigger, torch.full_like(before, cfg.shield_dwell), (before - 1).clamp(min=0))
+        elif cfg.shield_dwell > 0:
+            left = torch.where(trigger, cfg.shield_dwell, 0)
         if cfg.shield_hold:
             safe = hold(safe)
         action = torch.where(shielded[:, None], safe, action)
-    return action, shielded
+    return action, shielded, left
 
 
 def _speed_value(cfg: PlannerConfig, obs: torch.Tensor) -> torch.Tensor:
@@ -433,6 +451,7 @@ def plan(
     lagrange_lambda: float = 0.0,
     critic: Critic | None = None,
     prev_action: torch.Tensor | None = None,
+    shield_left: torch.Tensor | None = None,
 ) -> PlanResult:
     """One GMM-CCEM decision for B envs (module docstring).
 
@@ -450,6 +469,8 @@ def plan(
         critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
         prev_action: ``(B, A)`` the action executed before ``o_t`` (the comfort term's ``a_{-1}``;
             zeros when None).
+        shield_left: ``(B,)`` the previous decision's ``trace.shield_left`` (``shield_dwell``; None:
+            no dwell carried over).
     """
     # -- checks ---------------------------------------------------------------------------------
     if cfg.use_rl_expert and actor is None:
@@ -630,7 +651,9 @@ def plan(
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
     plan_feasible = plan_c <= cfg.cost_budget
-    action, shielded = _executed_action(cfg, plan_seq[:, 0], plan_c, prev_action, rule, obs)
+    action, shielded, shield_left = _executed_action(
+        cfg, plan_seq[:, 0], plan_c, prev_action, rule, obs, shield_left
+    )
     trace = PlanTrace(
         router_weights=weights,
         budget=budget,
@@ -653,6 +676,7 @@ def plan(
         plan_cost=plan_c,
         plan_feasible=plan_feasible,
         shielded=shielded,
+        shield_left=shield_left,
         advantage=advantage,
         plan=plan_seq,
     )
