@@ -335,12 +335,10 @@ def _executed_action(
         if cfg.shield_brake > 0.0:  # the rule expert brakes hard on the real observation: trust it
             trigger = trigger | (safe[:, 0] < -cfg.shield_brake)
         shielded = trigger
-        if cfg.shield_dwell > 0 and shield_left is not None:
-            before = shield_left.to(first.device).long().reshape(B)
+        if cfg.shield_dwell > 0:
+            before = left if shield_left is None else shield_left.to(first.device).long().reshape(B)
             shielded = trigger | (before > 0)
-            left = torch.where(trigger, torch.full_like(before, cfg.shield_dwell), (before - 1).clamp(min=0))
-        elif cfg.shield_dwell > 0:
-            left = torch.where(trigger, cfg.shield_dwell, 0)
+            left = torch.where(trigger, cfg.shield_dwell, (before - 1).clamp(min=0))
         if cfg.shield_hold:
             safe = hold(safe)
         action = torch.where(shielded[:, None], safe, action)
