@@ -232,6 +232,12 @@ def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_
     shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
     assert bool(shield.trace.shielded.all())
     assert torch.allclose(shield.action, prev + 0.4 * (rule(obs).float().clamp(-1, 1) - prev), atol=1e-6)
+    # ... or, with shield_hold_steer, on its steering only: its braking acts at once
+    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6), shield_hold_steer=True)
+    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
+    safe = rule(obs).float().clamp(-1, 1)
+    assert bool(shield.trace.shielded.all()) and torch.allclose(shield.action[:, 0], safe[:, 0])
+    assert torch.allclose(shield.action[:, 1], prev[:, 1] + 0.4 * (safe[:, 1] - prev[:, 1]), atol=1e-6)
 
 
 class SpeedDynamics(PointDynamics):

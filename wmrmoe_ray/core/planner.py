@@ -134,6 +134,7 @@ class PlannerConfig:
     action_smoothing: tuple[float, float] = (0.0, 0.0)
     shield_brake: float = 0.0  # "rule" acts too when its own acceleration is below -shield_brake (0: off)
     shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)
+    shield_hold_steer: bool = False  # ... to the shield's steering only (its braking acts at once)
     # the shield stays on for this many steps after its last trigger (0: it acts only on the steps
     # that trigger it); against chattering between plan and shield (docs/PLANNER.md "Dwell")
     shield_dwell: int = 0
@@ -341,6 +342,8 @@ def _executed_action(
             left = torch.where(trigger, cfg.shield_dwell, (before - 1).clamp(min=0))
         if cfg.shield_hold:
             safe = hold(safe)
+        elif cfg.shield_hold_steer:
+            safe = torch.cat([safe[:, :1], hold(safe)[:, 1:]], -1)
         action = torch.where(shielded[:, None], safe, action)
     return action, shielded, left
 
