@@ -126,6 +126,25 @@ def test_planner_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint)
         CheckpointBatchPolicy(checkpoint, cfg, {"world_model": {"deter": 8}})
 
 
+def test_rule_expert_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint):
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    cfg = env_cfg("medium")
+    p = CheckpointBatchPolicy(checkpoint, cfg, {"rule": {"kp_lateral": 0.5, "kp_heading": 2.0}})
+    # the override reaches the rule expert the agent plans and shields with, not only the config
+    assert p.agent.parts.rule.cfg.kp_lateral == 0.5 and p.agent.parts.rule.cfg.kp_heading == 2.0
+    base = CheckpointBatchPolicy(checkpoint, cfg, {})
+    assert base.agent.parts.rule.cfg.kp_heading == MethodConfig.from_preset("debug").rule.kp_heading != 2.0
+    (rec,) = run_episode_group([HighwayCMDPEnv(cfg)], p, [3])
+    assert rec["steps"] >= 1
+    with pytest.raises(ConfigError, match="kp_lateal"):
+        CheckpointBatchPolicy(checkpoint, cfg, {"rule": {"kp_lateal": 0.5}})
+    with pytest.raises(ConfigError, match=r"rule\.kp_heading"):
+        CheckpointBatchPolicy(checkpoint, cfg, {"rule": {"kp_heading": -1.0}})
+    with pytest.raises(ValueError, match=r"rule\.<key>"):
+        CheckpointBatchPolicy(checkpoint, cfg, {"rule": 3})
+
+
 def test_eval_cli_names_a_bad_planner_option(checkpoint, tmp_path, capsys):
     from wmrmoe_ray.cli import main
 

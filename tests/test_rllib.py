@@ -217,3 +217,47 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         assert len(calls) == 2 and min(calls) >= 20, calls  # both runners delivered fragments
     finally:
         algo.stop()
+
+
+def test_envs_of_one_runner_plan_in_one_batched_call(ray_local):
+    """``--num-envs-per-runner E``: one Agent.step plans for all E envs; every env's episodes
+    carry their own plan traces and reach the learner."""
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
+    algo = (
+        WMRMoEConfig()
+        .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
+        .env_runners(
+            num_env_runners=1,
+            num_envs_per_env_runner=2,
+            rollout_fragment_length=20,
+            num_cpus_per_env_runner=0.5,  # the module fixture's runner holds one of the two CPUs
+        )
+        .training(
+            preset="debug",
+            method={"training": {"prefill_steps": 8, "planner_start_steps": 8, "router_start_steps": 8}},
+        )
+        .debugging(log_level="ERROR")
+        .build_algo()
+    )
+    try:
+        first = algo.train()
+        assert first["wmrmoe/env_steps"] >= 40  # 20 steps in each of the two envs (RLlib may add one)
+        assert algo.train()["wmrmoe/learner_updates"] > 0
+
+        def sample(r):
+            calls = r.module.act_calls
+            eps = r.sample()
+            planned = [np.asarray(e.get_extra_model_outputs("trace_planned")) for e in eps]
+            return r.module.act_calls - calls, [len(e) for e in eps], planned
+
+        ((calls, lengths, planned),) = algo.env_runner_group.foreach_env_runner(
+            sample, local_env_runner=False
+        )
+        assert sum(lengths) >= 40 and len(lengths) >= 2, lengths  # chunks of both envs' episodes
+        # one batched plan per vector step, not one per env: every call acts for both envs, except
+        # for an env that is resetting after its episode ended (at most one step per episode)
+        assert 2 * calls <= sum(lengths) + len(lengths) < 2 * sum(lengths), (calls, lengths)
+        assert all(len(p) == n and p.all() for p, n in zip(planned, lengths, strict=True))
+    finally:
+        algo.stop()

@@ -139,7 +139,8 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
         action="append",
         metavar="KEY=VALUE",
         help="policy option, repeatable (e.g. v0=28 for idm-mobil; planner.cost_budget=0.5 or "
-        "planner.horizon=15 for a checkpoint: planner settings may differ from training's)",
+        "planner.horizon=15 or rule.kp_lateral=1.0 for a checkpoint: planner and rule-expert settings "
+        "may differ from training's)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -28,14 +28,14 @@ from typing import Any
 import numpy as np
 
 
-def _config(preset: str, runners: int, method: dict[str, Any]) -> Any:
+def _config(preset: str, runners: int, method: dict[str, Any], envs: int = 1) -> Any:
     from wmrmoe_ray.envs import ENV_ID
     from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
     return (
         WMRMoEConfig()
         .environment(ENV_ID, env_config={})
-        .env_runners(num_env_runners=runners, num_envs_per_env_runner=1, rollout_fragment_length=50)
+        .env_runners(num_env_runners=runners, num_envs_per_env_runner=envs, rollout_fragment_length=50)
         .training(preset=preset, method=method)
         .debugging(log_level="ERROR")
     )
@@ -44,7 +44,9 @@ def _config(preset: str, runners: int, method: dict[str, Any]) -> Any:
 NO_UPDATES = {"training": {"prefill_steps": 10**9, "planner_start_steps": 10**9}}
 
 
-def sampling(preset: str, runners: int, seconds: float, mode: str = "rounds") -> dict[str, float]:
+def sampling(
+    preset: str, runners: int, seconds: float, mode: str = "rounds", envs: int = 1
+) -> dict[str, float]:
     """Env steps/s of sampling alone with ``runners`` env runners (the module plans every step).
 
     ``mode="rounds"``: one fragment per runner per round, the next round when all are back.
@@ -56,7 +58,7 @@ def sampling(preset: str, runners: int, seconds: float, mode: str = "rounds") ->
         raise ValueError(f"mode={mode!r}: choose 'rounds' or 'pipelined'")
     from wmrmoe_ray.rllib.algorithm import fetch_first_ready
 
-    algo = _config(preset, runners, NO_UPDATES).build_algo()
+    algo = _config(preset, runners, NO_UPDATES, envs).build_algo()
     try:
         group = algo.env_runner_group
 

@@ -19,18 +19,22 @@ from wmrmoe_ray.eval.policies import register_checkpoint_loader
 from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
 
 
-def build_agent(payload: dict[str, Any], planner: dict[str, Any] | None = None) -> tuple[Any, Any, float]:
+def build_agent(
+    payload: dict[str, Any], planner: dict[str, Any] | None = None, rule: dict[str, Any] | None = None
+) -> tuple[Any, Any, float]:
     """Parts and :class:`Agent` from a payload; returns ``(agent, method_cfg, lambda)``.
 
-    ``planner`` overrides the checkpoint's planner settings (strictly validated): the planner has
-    no weights, so its horizon, budget ``d_H``, candidates etc. may differ from training's.
+    ``planner`` and ``rule`` override the checkpoint's planner and rule-expert settings (strictly
+    validated): neither has weights, so the horizon, budget ``d_H``, candidates, or the rule
+    expert's IDM/MOBIL parameters and lateral gains may differ from training's.
     """
     from wmrmoe_ray.core.agent import Agent
     from wmrmoe_ray.core.config import MethodConfig, build_parts
 
     method = payload["method"]
-    if planner:
-        method = {**method, "planner": {**method.get("planner", {}), **planner}}
+    for section, override in (("planner", planner), ("rule", rule)):
+        if override:
+            method = {**method, section: {**method.get(section, {}), **override}}
     cfg = MethodConfig.from_dict(method)
     parts = build_parts(cfg)
     state = payload["state_dict"]
@@ -61,15 +65,16 @@ class CheckpointBatchPolicy:
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         options = dict(options or {})
         seed = int(options.pop("seed", 0))
-        planner = options.pop("planner", {})
-        if options or not isinstance(planner, dict):
-            bad = sorted(options) or ["planner"]
+        sections = {name: options.pop(name, {}) for name in ("planner", "rule")}
+        flat = [name for name, value in sections.items() if not isinstance(value, dict)]
+        if options or flat:
+            bad = sorted(options) or flat
             raise ValueError(
-                f"checkpoint policies take the options 'seed' and 'planner.<key>' "
-                f"(e.g. planner.cost_budget=0.5), got {bad}"
+                f"checkpoint policies take the options 'seed', 'planner.<key>' and 'rule.<key>' "
+                f"(e.g. planner.cost_budget=0.5, rule.kp_lateral=1.0), got {bad}"
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
-        self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, planner)
+        self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, **sections)
         self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
         self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
         self._base_seed = seed
