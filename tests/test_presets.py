@@ -140,6 +140,7 @@ def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
         (["--seconds", "0"], "--seconds"),
         (["--mode", "async"], "--mode"),
         (["--preset", "cpuu"], "preset"),
+        (["--envs-per-runner", "0"], "--envs-per-runner"),
     )
     for argv, match in bad:
         with pytest.raises(SystemExit) as exc:

@@ -63,7 +63,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")
     p.add_argument("--stop-env-steps", type=int, required=True, help="stop after this many env steps")
     p.add_argument("--num-env-runners", type=int, default=1, help="remote env runner actors (default 1)")
-    p.add_argument("--num-envs-per-runner", type=int, default=1, help="envs per runner (default 1)")
+    p.add_argument(
+        "--num-envs-per-runner",
+        type=int,
+        default=1,
+        help="envs per runner, planned for in one batched call (default 1; the README run uses 4)",
+    )
     p.add_argument("--rollout-fragment-length", type=int, default=50, help="steps per env per sample")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--address", default=None, help="existing Ray cluster; default: a local Ray")

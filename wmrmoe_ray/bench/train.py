@@ -9,6 +9,8 @@
   flight and is asked again as soon as it returns: ``--overlap-sampling``); per mode, the runners'
   busy fraction (time inside ``sample()`` / (runners x wall time)) shows how much of the shortfall
   from 2x is waiting rather than slower sampling;
+- with ``--envs-per-runner E`` (E > 1), also env steps/s of one runner stepping E envs, whose
+  module plans for all of them in one batched call, against one runner with one env (rounds mode);
 - the planner's share of sampling time (time inside ``Agent.step`` / wall time of ``sample()``);
 - learner updates/s on replayed ``B x T`` batches (local learner, this process);
 - peak resident memory of one env runner process and of the learner process;
@@ -92,6 +94,7 @@ def sampling(
             rate = sum(n / t for n, t in per_runner.values() if t > 0)
         return {
             "runners": runners,
+            "envs_per_runner": envs,
             "mode": mode,
             "env_steps": steps,
             "wall_s": wall,
@@ -200,10 +203,18 @@ def main(argv: list[str] | None = None) -> int:
         default="both",
         help="sampling mode(s) to measure (default both; see the module docstring)",
     )
+    p.add_argument(
+        "--envs-per-runner",
+        type=int,
+        default=1,
+        help="also measure one runner with this many envs against one with a single env (default 1: off)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.seconds <= 0:
         p.error(f"--seconds {args.seconds}: give a positive measurement time, e.g. 60")
+    if not 1 <= args.envs_per_runner <= 64:
+        p.error(f"--envs-per-runner {args.envs_per_runner}: give 1 (off) to 64 envs per runner")
     modes = ("rounds", "pipelined") if args.mode == "both" else (args.mode,)
     from wmrmoe_ray.core.config import MethodConfig
     from wmrmoe_ray.core.strict_config import ConfigError
@@ -229,10 +240,23 @@ def main(argv: list[str] | None = None) -> int:
                 "sampling_2_runners": two,
                 "speedup_2_over_1": two["steps_per_s"] / one["steps_per_s"],
             }
+        vector = None
+        if args.envs_per_runner > 1:
+            single = sampled.get("rounds", {}).get("sampling_1_runner")
+            if single is None:  # --mode pipelined: the single-env reference in rounds mode
+                single = sampling(args.preset, 1, args.seconds)
+            many = sampling(args.preset, 1, args.seconds, envs=args.envs_per_runner)
+            vector = {
+                "sampling_1_env": single,
+                "sampling_e_envs": many,
+                "speedup_e_over_1": many["steps_per_s"] / single["steps_per_s"],
+            }
         learn = learner(args.preset, args.seconds)
     finally:
         ray.shutdown()
     out = {"preset": args.preset, "sampling": sampled, "learner": learn, "replay": replay}
+    if vector is not None:
+        out["envs_per_runner"] = vector
     runner_rss = max(
         m[k]["runner_peak_rss_mb"]
         for m in sampled.values()
@@ -248,6 +272,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"{two['steps_per_s']:.1f} steps/s, ratio {m['speedup_2_over_1']:.2f}; planner share "
                 f"{one['planner_share']:.2f} / {two['planner_share']:.2f}; runners busy "
                 f"{one['runner_busy_fraction']:.2f} / {two['runner_busy_fraction']:.2f}"
+            )
+        if vector is not None:
+            one, many = vector["sampling_1_env"], vector["sampling_e_envs"]
+            print(
+                f"envs per runner (rounds, 1 runner): 1 env {one['steps_per_s']:.1f} steps/s, "
+                f"{many['envs_per_runner']} envs {many['steps_per_s']:.1f} steps/s, ratio "
+                f"{vector['speedup_e_over_1']:.2f}; planner share {one['planner_share']:.2f} / "
+                f"{many['planner_share']:.2f}; runner peak RSS {many['runner_peak_rss_mb']:.0f} MB"
             )
         print(
             f"learner: {learn['updates_per_s']:.2f} updates/s of {learn['replayed_steps_per_update']} "

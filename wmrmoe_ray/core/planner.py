@@ -45,7 +45,8 @@ Decisions where the paper is silent (docs/PLANNER.md):
   shield"); ``comfort_weight`` adds the env's known comfort term of the actions to R;
   ``action_smoothing`` holds the executed action toward the previous one; ``shield_brake`` lets the
   shield act when the rule expert brakes hard; ``speed_value_steps`` adds the env's known efficiency
-  reward of the decoded final speed at the horizon.
+  reward of the decoded final speed at the horizon. What is executed (hold, shield, dwell) is
+  :func:`wmrmoe_ray.core.shield.executed_action`.
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ from wmrmoe_ray.core.router import (
     summarize_memory,
 )
 from wmrmoe_ray.core.rule_expert import RuleExpert
+from wmrmoe_ray.core.shield import executed_action
 from wmrmoe_ray.core.strict_config import ConfigError, check_range
 
 VX = EGO_FEATURES.index("vx")  # the ego's longitudinal speed in the observation
@@ -298,54 +300,6 @@ def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x[b, idx[b, e]]`` for x (B, P, ...) and idx (B, E) -> (B, E, ...)."""
     shape = idx.shape + x.shape[2:]
     return torch.gather(x, 1, idx.reshape(*idx.shape, *([1] * (x.dim() - 2))).expand(shape))
-
-
-def _executed_action(
-    cfg: PlannerConfig,
-    first: torch.Tensor,
-    plan_cost: torch.Tensor,
-    prev_action: torch.Tensor | None,
-    rule: RuleExpert | None,
-    obs: torch.Tensor,
-    shield_left: torch.Tensor | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's (held too
-    with ``shield_hold``); ``shielded`` (B,) and the shield's dwell steps left after this one (B,).
-
-    The shield acts where it triggers (plan cost above its budget, or the rule expert braking
-    harder than ``shield_brake``) and, with ``shield_dwell = n``, on the n steps after a trigger."""
-    if any(cfg.action_smoothing) and prev_action is not None:
-        last = prev_action.to(first.device, first.dtype)
-        keep = 1.0 - torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
-
-        def hold(a: torch.Tensor) -> torch.Tensor:
-            return last + keep * (a - last)
-    else:
-
-        def hold(a: torch.Tensor) -> torch.Tensor:
-            return a
-
-    action = hold(first)
-    B = first.shape[0]
-    shielded = torch.zeros(B, dtype=torch.bool, device=first.device)
-    left = torch.zeros(B, dtype=torch.long, device=first.device)
-    if cfg.infeasible_action == "rule":
-        assert rule is not None
-        trigger = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
-        safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
-        if cfg.shield_brake > 0.0:  # the rule expert brakes hard on the real observation: trust it
-            trigger = trigger | (safe[:, 0] < -cfg.shield_brake)
-        shielded = trigger
-        if cfg.shield_dwell > 0:
-            before = left if shield_left is None else shield_left.to(first.device).long().reshape(B)
-            shielded = trigger | (before > 0)
-            left = torch.where(trigger, cfg.shield_dwell, (before - 1).clamp(min=0))
-        if cfg.shield_hold:
-            safe = hold(safe)
-        elif cfg.shield_hold_steer:
-            safe = torch.cat([safe[:, :1], hold(safe)[:, 1:]], -1)
-        action = torch.where(shielded[:, None], safe, action)
-    return action, shielded, left
 
 
 def _speed_value(cfg: PlannerConfig, obs: torch.Tensor) -> torch.Tensor:
@@ -652,7 +606,7 @@ def plan(
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
     plan_feasible = plan_c <= cfg.cost_budget
-    action, shielded, shield_left = _executed_action(
+    action, shielded, shield_left = executed_action(
         cfg, plan_seq[:, 0], plan_c, prev_action, rule, obs, shield_left
     )
     trace = PlanTrace(
