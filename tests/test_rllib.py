@@ -14,14 +14,19 @@ pytestmark = pytest.mark.ray
 ENV = {"vehicles_count": 6, "duration": 3.0}
 
 
-def build(preset_overrides=None, runners=1):
+def build(preset_overrides=None, runners=1, envs=1, cpus_per_runner=1, **training):
     from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
     cfg = (
         WMRMoEConfig()
         .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
-        .env_runners(num_env_runners=runners, num_envs_per_env_runner=1, rollout_fragment_length=20)
-        .training(preset="debug", method=preset_overrides or {})
+        .env_runners(
+            num_env_runners=runners,
+            num_envs_per_env_runner=envs,
+            rollout_fragment_length=20,
+            num_cpus_per_env_runner=cpus_per_runner,
+        )
+        .training(preset="debug", method=preset_overrides or {}, **training)
         .debugging(log_level="ERROR")
     )
     return cfg.build_algo()
@@ -186,22 +191,10 @@ def test_corrupt_checkpoint_is_refused(tmp_path):
 
 def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
     """Pipelined sampling: after each iteration every runner already samples its next fragment."""
-    from wmrmoe_ray.rllib.algorithm import SAMPLE_TAG, WMRMoEConfig
+    from wmrmoe_ray.rllib.algorithm import SAMPLE_TAG
 
-    algo = (
-        WMRMoEConfig()
-        .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
-        # half a CPU each: the module fixture's runner holds one of the test runtime's two
-        .env_runners(
-            num_env_runners=2,
-            num_envs_per_env_runner=1,
-            rollout_fragment_length=20,
-            num_cpus_per_env_runner=0.5,
-        )
-        .training(preset="debug", overlap_sampling=True)
-        .debugging(log_level="ERROR")
-        .build_algo()
-    )
+    # half a CPU each: the module fixture's runner holds one of the test runtime's two
+    algo = build(runners=2, cpus_per_runner=0.5, overlap_sampling=True)
     try:
         manager = algo.env_runner_group._worker_manager
         steps = []
@@ -222,24 +215,9 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
 def test_envs_of_one_runner_plan_in_one_batched_call(ray_local):
     """``--num-envs-per-runner E``: one Agent.step plans for all E envs; every env's episodes
     carry their own plan traces and reach the learner."""
-    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
-
-    algo = (
-        WMRMoEConfig()
-        .environment("wmrmoe/HighwayCMDP-v0", env_config=ENV)
-        .env_runners(
-            num_env_runners=1,
-            num_envs_per_env_runner=2,
-            rollout_fragment_length=20,
-            num_cpus_per_env_runner=0.5,  # the module fixture's runner holds one of the two CPUs
-        )
-        .training(
-            preset="debug",
-            method={"training": {"prefill_steps": 8, "planner_start_steps": 8, "router_start_steps": 8}},
-        )
-        .debugging(log_level="ERROR")
-        .build_algo()
-    )
+    # half a CPU: the module fixture's runner holds one of the test runtime's two
+    planner_from_8 = {"training": {"prefill_steps": 8, "planner_start_steps": 8, "router_start_steps": 8}}
+    algo = build(planner_from_8, envs=2, cpus_per_runner=0.5)
     try:
         first = algo.train()
         assert first["wmrmoe/env_steps"] >= 40  # 20 steps in each of the two envs (RLlib may add one)
