@@ -56,6 +56,13 @@ class RuleExpertConfig:
     kp_lateral: float = 1.0 / 0.6  # [1/s] highway-env ControlledVehicle.KP_LATERAL
     kp_heading: float = 1.0 / 0.2  # [1/s] highway-env ControlledVehicle.KP_HEADING
     tau_pursuit: float = 0.1  # [s] highway-env TAU_PURSUIT (unused on straight roads)
+    # lane keeping (target = current lane) with its own gains; 0 = kp_lateral / kp_heading
+    recentre_kp_lateral: float = 0.0  # [1/s]
+    recentre_kp_heading: float = 0.0  # [1/s]
+    # a car more than commit_offset m off its lane centre and heading toward the neighbouring lane
+    # on that side targets that lane when MOBIL's safety criterion holds there, gain or not
+    # (completes a lane change begun by someone else: the planner); 0 = off
+    commit_offset: float = 0.0  # [m]
     std: float = 0.05  # Sigma_eps of eq. pi_R, in normalised action units
 
     def validate(self) -> None:
@@ -70,6 +77,8 @@ class RuleExpertConfig:
             "kp_heading",
         ):
             check_range(f"rule.{name}", getattr(self, name), 0.0, lo_open=True)
+        for name in ("recentre_kp_lateral", "recentre_kp_heading", "commit_offset"):
+            check_range(f"rule.{name}", getattr(self, name), 0.0)
         check_range("rule.politeness", self.politeness, 0.0, 1.0)
         check_range("rule.b_safe", self.b_safe, 0.0)
         check_range("rule.std", self.std, 0.0, 1.0, lo_open=True)
@@ -189,6 +198,17 @@ class RuleExpert:
         score = torch.where(candidate, gain, torch.full_like(gain, -_INF))
         best_gain, best_lane = score.max(dim=1)
         target = torch.where(best_gain > -_INF / 2, best_lane, lane)
+        if cfg.commit_offset > 0.0:
+            offset = y - lane.to(o.dtype) * w
+            side = torch.sign(offset).long()
+            toward = (lane + side).clamp(0, n_lanes - 1)
+            commit = (
+                (offset.abs() > cfg.commit_offset)
+                & (torch.sign(heading).long() == side)
+                & (toward != lane)
+                & torch.gather(safe, 1, toward[:, None]).squeeze(1)
+            )
+            target = torch.where(commit, toward, target)
 
         # -- longitudinal command ----------------------------------------------------------
         a_target = torch.gather(a_lane, 1, target[:, None]).squeeze(1)
@@ -197,11 +217,14 @@ class RuleExpert:
         # -- lateral command: highway-env's steering_control toward the target lane centre --
         v_safe = torch.where(v.abs() > 1e-2, v, torch.full_like(v, 1e-2))
         lat_err = y - target.to(o.dtype) * w
-        lat_speed_cmd = -cfg.kp_lateral * lat_err
+        keeping = target == lane
+        kp_lat = torch.where(keeping, cfg.recentre_kp_lateral or cfg.kp_lateral, cfg.kp_lateral)
+        kp_head = torch.where(keeping, cfg.recentre_kp_heading or cfg.kp_heading, cfg.kp_heading)
+        lat_speed_cmd = -kp_lat * lat_err
         heading_cmd = torch.asin((lat_speed_cmd / v_safe).clamp(-1.0, 1.0))
         heading_ref = heading_cmd.clamp(-math.pi / 4, math.pi / 4)
         err = torch.remainder(heading_ref - heading + math.pi, 2 * math.pi) - math.pi
-        heading_rate = cfg.kp_heading * err
+        heading_rate = kp_head * err
         slip = torch.asin((VEHICLE_LENGTH / 2 / v_safe * heading_rate).clamp(-1.0, 1.0))
         steer = torch.atan(2 * torch.tan(slip))
 
