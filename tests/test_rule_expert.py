@@ -108,3 +108,42 @@ def test_closed_loop_short_episodes_stay_on_the_road():
             obs, _, term, trunc, info = env.step(EXPERT(torch.as_tensor(obs)).numpy())
             done = term or trunc
         assert not info["offroad"] and not info["crashed"]
+
+
+def test_recentring_gains_apply_to_lane_keeping_only():
+    soft = RuleExpert(L, RuleExpertConfig(recentre_kp_heading=2.5, recentre_kp_lateral=0.83))
+    # 1.6 m left of lane 1's centre, heading further away, free road: it keeps lane 1
+    drift = torch.as_tensor(make_obs(L, ego_y=5.6, heading=0.1))
+    (a_hard, t_hard), (a_soft, t_soft) = EXPERT.decide(drift), soft.decide(drift)
+    assert int(t_hard) == int(t_soft) == 1
+    assert a_hard[1] < a_soft[1] < 0.0  # both steer back, the recentring gains less sharply
+    assert a_hard[0] == pytest.approx(float(a_soft[0]))
+    # a MOBIL lane change keeps the lane-change gains
+    change = torch.as_tensor(make_obs(L, ego_y=4.0, neighbours=[(25.0, 0.0, -8.0), (30.0, -4.0, -8.0)]))
+    (a_hard, t_hard), (a_soft, t_soft) = EXPERT.decide(change), soft.decide(change)
+    assert int(t_hard) == int(t_soft) == 2
+    assert torch.allclose(a_hard, a_soft)
+
+
+def test_commit_offset_completes_a_begun_lane_change_when_safe():
+    commit = RuleExpert(L, RuleExpertConfig(commit_offset=1.0))
+    toward = torch.as_tensor(make_obs(L, ego_y=5.6, heading=0.1))  # 1.6 m toward lane 2, heading there
+    assert int(EXPERT.decide(toward)[1]) == 1  # no gain in lane 2: MOBIL alone goes back
+    action, target = commit.decide(toward)
+    assert int(target) == 2 and action[1] > -0.05  # carries on instead of snapping back
+    # not when heading back, not below the offset, not into an unsafe lane
+    assert int(commit.decide(torch.as_tensor(make_obs(L, ego_y=5.6, heading=-0.1)))[1]) == 1
+    assert int(commit.decide(torch.as_tensor(make_obs(L, ego_y=4.8, heading=0.1)))[1]) == 1
+    blocked = make_obs(L, ego_y=5.6, heading=0.1, neighbours=[(1.0, 2.4, 0.0)])  # alongside in lane 2
+    assert int(commit.decide(torch.as_tensor(blocked))[1]) == 1
+    # on the road's edge lane there is no lane beyond to commit to
+    edge = torch.as_tensor(make_obs(L, ego_y=(L.lanes_count - 1) * L.lane_width + 1.6, heading=0.1))
+    assert int(commit.decide(edge)[1]) == L.lanes_count - 1
+
+
+def test_new_rule_options_are_range_checked():
+    from wmrmoe_ray.core.strict_config import ConfigError, from_mapping
+
+    for key in ("recentre_kp_lateral", "recentre_kp_heading", "commit_offset"):
+        with pytest.raises(ConfigError, match=f"rule.{key}"):
+            from_mapping(RuleExpertConfig, {key: -1.0}).validate()

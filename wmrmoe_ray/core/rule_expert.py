@@ -13,6 +13,9 @@ a change to lane ``l'`` is *safe* if the new follower's predicted acceleration a
 ``a_ego(l') - a_ego(l) + p * (followers' gains) >= gain_threshold``. The best safe, worthwhile lane
 is the target; the steering follows highway-env's cascaded lateral/heading controller toward its
 centre, clipped to the steering range. The target lane is always a lane of the road.
+Lane keeping (target = current lane) may take its own gains (``recentre_kp_*``), and with
+``commit_offset`` a car already well on its way toward a neighbouring lane that MOBIL finds safe
+completes the change (the planner's shield inherits lane changes the plan began).
 
 Partial observability: the observation holds only the K nearest vehicles. When every slot is
 filled, a vehicle not observed in a lane may still be just beyond the K-th distance; with
