@@ -280,7 +280,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the shield's lane keeping turns the heading back at half highway-env's gain (lane changes
         # keep it): its saturated snap-backs carried half the steering cost. Eval-only on the
         # stop-14 checkpoint, seed bank 1, 32 eps: comfort -12.4 / -14.8 / -17.7 -> -8.7 / -12.9 /
-        # -13.7, AER paired +2.7 / -1.5 / +9.5 (docs/TRAINING.md "The shield's lateral controller")
+        # -13.7, AER paired +2.7 / -1.5 / +9.5; the main command with it (runs/e5): comfort 2.5-3.3
+        # better, efficiency 2.6-3.9 lower (docs/TRAINING.md "Lane keeping with its own gains")
         "rule": {"recentre_kp_heading": 2.5},
         # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
         # ratio; docs/WORLD_MODEL.md: about 3 000 updates give a usable cost model) and 8 000 more
