@@ -221,8 +221,13 @@ class RuleExpert:
         v_safe = torch.where(v.abs() > 1e-2, v, torch.full_like(v, 1e-2))
         lat_err = y - target.to(o.dtype) * w
         keeping = target == lane
-        kp_lat = torch.where(keeping, cfg.recentre_kp_lateral or cfg.kp_lateral, cfg.kp_lateral)
-        kp_head = torch.where(keeping, cfg.recentre_kp_heading or cfg.kp_heading, cfg.kp_heading)
+
+        def steer_gain(change: float, recentre: float) -> torch.Tensor | float:
+            # the rule expert runs inside the planner's imagination: no per-row gains unless asked
+            return torch.where(keeping, recentre, change) if recentre and recentre != change else change
+
+        kp_lat = steer_gain(cfg.kp_lateral, cfg.recentre_kp_lateral)
+        kp_head = steer_gain(cfg.kp_heading, cfg.recentre_kp_heading)
         lat_speed_cmd = -kp_lat * lat_err
         heading_cmd = torch.asin((lat_speed_cmd / v_safe).clamp(-1.0, 1.0))
         heading_ref = heading_cmd.clamp(-math.pi / 4, math.pi / 4)
