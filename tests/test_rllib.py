@@ -212,6 +212,30 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         algo.stop()
 
 
+def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local):
+    """num_env_runners=0: nothing to pipeline; the local runner samples one fragment per iteration."""
+    algo = build(runners=0, overlap_sampling=True)
+    try:
+        steps = [algo.train()["wmrmoe/env_steps"] for _ in range(2)]
+        assert steps == [20, 40], steps
+    finally:
+        algo.stop()
+
+
+def test_train_command_pipelines_by_default():
+    from wmrmoe_ray.cli import build_parser
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.training import build_config
+
+    base = ["train", "--preset", "debug", "--stop-env-steps", "10", "--out", "unused"]
+    parser = build_parser()
+    method, env_cfg = MethodConfig.from_preset("debug"), CMDPConfig()
+    on = build_config(method, env_cfg, parser.parse_args(base))
+    off = build_config(method, env_cfg, parser.parse_args([*base, "--no-overlap-sampling"]))
+    assert on.overlap_sampling is True and off.overlap_sampling is False
+
+
 def test_envs_of_one_runner_plan_in_one_batched_call(ray_local):
     """``--num-envs-per-runner E``: one Agent.step plans for all E envs; every env's episodes
     carry their own plan traces and reach the learner."""

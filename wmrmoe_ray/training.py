@@ -98,7 +98,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=None, help="training seed (method training.seed)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
-    p.add_argument("--overlap-sampling", action="store_true", help="sample while the learner updates")
+    p.add_argument(
+        "--overlap-sampling",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="pipelined sampling: the env runners sample while the learner updates (default); "
+        "--no-overlap-sampling samples one fragment per runner, then learns",
+    )
     p.add_argument("--save-replay", action="store_true", help="include the replay buffer in checkpoints")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
     p.set_defaults(func=cmd_train)

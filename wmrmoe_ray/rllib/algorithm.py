@@ -11,6 +11,9 @@ request in flight, an iteration takes the fragments that are ready (waiting for 
 asks their runners for the next at once, so sampling and learning run at the same time and no
 runner waits for a slower one; the policy that samples is then up to one iteration behind the
 learner (weights are synced fire-and-forget; a busy runner takes them after its fragment).
+Without remote env runners (``num_env_runners=0``) there is nothing to pipeline and it samples
+sequentially. ``WMRMoEConfig`` defaults to sequential sampling (deterministic given the seeds);
+``wmrmoe train`` pipelines by default (``--no-overlap-sampling`` for sequential).
 """
 
 from __future__ import annotations
@@ -181,7 +184,7 @@ class WMRMoE(Algorithm):
     def training_step(self) -> None:
         t_iter = time.perf_counter()
         cfg = self.method_cfg
-        if self.config.overlap_sampling:
+        if self.config.overlap_sampling and self.env_runner_group.num_remote_env_runners() > 0:
             episodes, sample_s = self._collect_ready()
         else:
             t0 = time.perf_counter()
