@@ -212,6 +212,22 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         algo.stop()
 
 
+def test_runners_get_the_global_env_step_count_without_a_state_sync(ray_local):
+    """No blocking connector-state sync (it stalls pipelined sampling); the runners still get the
+    global env-step count (their planner-start clock), not their own share of it."""
+    algo = build(runners=2, cpus_per_runner=0.5)
+    try:
+        assert algo.config._dont_auto_sync_env_runner_states is True
+        for _ in range(2):
+            steps = algo.train()["wmrmoe/env_steps"]
+        seen = algo.env_runner_group.foreach_env_runner(
+            lambda r: r.num_env_steps_sampled_lifetime, local_env_runner=False
+        )
+        assert steps == 80 and seen == [steps, steps], (steps, seen)
+    finally:
+        algo.stop()
+
+
 def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local):
     """num_env_runners=0: nothing to pipeline; the local runner samples one fragment per iteration."""
     algo = build(runners=0, overlap_sampling=True)

@@ -4,9 +4,10 @@
 
 - env steps/s of sampling with 1 and with 2 env runners (planning from the first step, no learner
   updates, so that the two figures compare sampling alone), and their ratio, in two modes:
-  ``rounds`` (every runner samples one fragment, the driver waits for all: ``wmrmoe train``'s
-  default sequential sampling) and ``pipelined`` (every runner always has one fragment request in
-  flight and is asked again as soon as it returns: ``--overlap-sampling``); per mode, the runners'
+  ``rounds`` (every runner samples one fragment, the driver waits for all: ``wmrmoe train
+  --no-overlap-sampling`` and the ``WMRMoEConfig`` default) and ``pipelined`` (every runner always
+  has one fragment request in flight and is asked again as soon as it returns: ``wmrmoe train``'s
+  default); per mode, the runners'
   busy fraction (time inside ``sample()`` / (runners x wall time)) shows how much of the shortfall
   from 2x is waiting rather than slower sampling;
 - with ``--envs-per-runner E`` (E > 1), also env steps/s of one runner stepping E envs, whose

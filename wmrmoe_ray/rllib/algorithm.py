@@ -54,6 +54,15 @@ with warnings.catch_warnings():
     from ray.rllib.algorithms.dreamerv3.utils.add_is_firsts_to_batch import AddIsFirstsToBatch
 
 SAMPLE_TAG = "wmrmoe_sample"  # the tag of the pipelined sample requests (overlap_sampling)
+STEPS_TAG = "wmrmoe_env_steps"  # the tag of the env-step count sent to the runners
+
+
+def _env_steps_setter(steps: int) -> Any:
+    def set_steps(runner: Any) -> None:
+        # RLlib's runner passes t = its lifetime count (rounded to whole rounds) to the module
+        runner.num_env_steps_sampled_lifetime = steps
+
+    return set_steps
 
 
 def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any]]:
@@ -95,6 +104,12 @@ class WMRMoEConfig(AlgorithmConfig):
         # A planning env runner is slow; never drop its samples on a timeout (ANCHORS: RLlib's
         # default 60 s silently drops late samples). Ray's fault tolerance still restarts it.
         self.sample_timeout_s = None
+        # RLlib syncs the runners' connector states after every iteration by a blocking call to
+        # each runner, which waits for the fragment a pipelined runner is sampling (3.6 s per
+        # iteration, the learner idle). Our connectors keep no state (no observation filter), so
+        # training_step sends the runners only what that sync carried that they use: the global
+        # env-step count (their planner-start clock), fire-and-forget (_send_env_steps).
+        self._dont_auto_sync_env_runner_states = True
         self.callbacks_class = WMRMoECallbacks
         self.enable_rl_module_and_learner = True
         self.enable_env_runner_and_connector_v2 = True
@@ -231,6 +246,7 @@ class WMRMoE(Algorithm):
             self.env_runner_group.sync_weights(
                 from_worker_or_learner_group=self.learner_group, inference_only=True
             )
+        self._send_env_steps()
         wall = time.perf_counter() - t_iter
         self._busy["sample_s"] += sample_s
         self._busy["learn_s"] += learn_s
@@ -251,6 +267,16 @@ class WMRMoE(Algorithm):
             },
             window=1,
         )
+
+    def _send_env_steps(self) -> None:
+        """The global env-step count to every remote runner, fire-and-forget: a busy runner takes
+        it after its fragment; one request in flight per runner (a newer count replaces none that
+        is still queued, the next iteration sends it)."""
+        group = self.env_runner_group
+        if group.num_remote_env_runners() == 0:  # the local runner counts every step itself
+            return
+        group.fetch_ready_async_reqs(tags=STEPS_TAG, timeout_seconds=0.0)  # frees answered slots
+        group.foreach_env_runner_async(_env_steps_setter(self._env_steps), tag=STEPS_TAG)
 
     # -- overlapped sampling -------------------------------------------------------------
     def _collect_ready(self) -> tuple[list[Any], float]:
