@@ -212,7 +212,7 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         algo.stop()
 
 
-def test_runners_get_the_global_env_step_count_without_a_state_sync(ray_local):
+def test_runners_get_the_global_env_step_count_without_a_state_sync(ray_local, tmp_path):
     """No blocking connector-state sync (it stalls pipelined sampling); the runners still get the
     global env-step count (their planner-start clock), not their own share of it."""
     algo = build(runners=2, cpus_per_runner=0.5)
@@ -224,8 +224,18 @@ def test_runners_get_the_global_env_step_count_without_a_state_sync(ray_local):
             lambda r: r.num_env_steps_sampled_lifetime, local_env_runner=False
         )
         assert steps == 80 and seen == [steps, steps], (steps, seen)
+        path = algo.save_to_path(str(tmp_path / "ckpt"))
     finally:
         algo.stop()
+    resumed = build(runners=2, cpus_per_runner=0.5)
+    try:
+        resumed.restore_from_path(path)  # fresh runners, before their first fragment
+        seen = resumed.env_runner_group.foreach_env_runner(
+            lambda r: r.num_env_steps_sampled_lifetime, local_env_runner=False
+        )
+        assert seen == [80, 80], seen
+    finally:
+        resumed.stop()
 
 
 def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local):

@@ -270,8 +270,9 @@ class WMRMoE(Algorithm):
 
     def _send_env_steps(self) -> None:
         """The global env-step count to every remote runner, fire-and-forget: a busy runner takes
-        it after its fragment; one request in flight per runner (a newer count replaces none that
-        is still queued, the next iteration sends it)."""
+        it after its fragment. RLlib keeps one request per runner and tag in flight, so while the
+        last count still waits behind a fragment this one is dropped; the next iteration sends a
+        newer one. (A restore sets the runners' count itself: RLlib's restore_from_path.)"""
         group = self.env_runner_group
         if group.num_remote_env_runners() == 0:  # the local runner counts every step itself
             return
