@@ -220,11 +220,12 @@ class RuleExpert:
         # -- lateral command: highway-env's steering_control toward the target lane centre --
         v_safe = torch.where(v.abs() > 1e-2, v, torch.full_like(v, 1e-2))
         lat_err = y - target.to(o.dtype) * w
-        keeping = target == lane
 
         def steer_gain(change: float, recentre: float) -> torch.Tensor | float:
             # the rule expert runs inside the planner's imagination: no per-row gains unless asked
-            return torch.where(keeping, recentre, change) if recentre and recentre != change else change
+            if recentre and recentre != change:
+                return torch.where(target == lane, recentre, change)  # lane keeping: its own gain
+            return change
 
         kp_lat = steer_gain(cfg.kp_lateral, cfg.recentre_kp_lateral)
         kp_head = steer_gain(cfg.kp_heading, cfg.recentre_kp_heading)

@@ -4,7 +4,8 @@ training_step:
 1. sample ``rollout_fragment_length`` steps per env from every env runner (their RLModule plans);
 2. stage the episode chunks and commit finished episodes to the sequence replay;
 3. run as many learner updates as the training ratio owes (replayed steps per sampled env step);
-4. sync the weights, lambda included (a module buffer), to the env runners.
+4. sync the weights, lambda included (a module buffer), and the env-step count to the env runners
+   (RLlib's own per-iteration connector-state sync is off: ``_send_env_steps``).
 
 With ``overlap_sampling`` the env runners sample without pause: every runner has one fragment
 request in flight, an iteration takes the fragments that are ready (waiting for at least one) and
