@@ -350,6 +350,8 @@ def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
         (dict(speed_value_steps=-1), "speed_value_steps"),
         (dict(speed_value_cost=-0.1), "speed_value_cost"),
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),
+        (dict(mean_momentum=1.0), "mean_momentum"),
+        (dict(mean_momentum=-0.1), "mean_momentum"),
     ],
 )
 def test_shield_and_comfort_settings_are_validated(bad, match):
@@ -508,6 +510,31 @@ def test_memory_round_trip_and_warm_start():
     cold_err = (cold.action - a_star).abs().max()
     warm_err = (warm.action - a_star).abs().max()
     assert warm_err < 0.05 < 0.15 < cold_err, (warm_err, cold_err)
+
+
+def test_mean_momentum_pulls_the_final_means_toward_the_shifted_previous_ones():
+    dyn = PointDynamics(_target([0.3, -0.5]))
+    first = _plan(dyn, _cfg(iterations=2), batch=2)
+    mem = first.memory.reset(torch.tensor([False, True]))  # entry 1: an episode start
+    kw = dict(iterations=1, mean_momentum=0.0)
+    free = _plan(dyn, _cfg(**kw), batch=2, seed=3, memory=mem)
+    pulled = _plan(dyn, _cfg(**{**kw, "mean_momentum": 0.75}), batch=2, seed=3, memory=mem)
+    shifted = memory_gmm(
+        mem, batch=2, horizon=5, action_dim=2, components=2, init_std=0.5, perturb_std=0.1, weight_floor=0.05
+    ).means.reshape(2, 2, 5, 2)
+    want = 0.25 * free.trace.gmm_means[0] + 0.75 * shifted[0]
+    assert torch.allclose(pulled.trace.gmm_means[0], want, atol=1e-6)
+    assert not torch.allclose(free.trace.gmm_means[0], want, atol=1e-3)
+    # no valid memory (entry 1): nothing to pull toward, the means are the refit's
+    assert torch.allclose(pulled.trace.gmm_means[1], free.trace.gmm_means[1])
+    # the memory carries the pulled means on (an exponential filter across decisions)
+    assert torch.allclose(pulled.memory.gmm.means.reshape(2, 2, 5, 2)[0], want, atol=1e-6)
+    # the ablation without the memory expert has nothing to pull toward either
+    off = dict(iterations=1, use_memory_expert=False, use_rl_expert=True)
+    actor = FixedActor([0.1, 0.1])
+    a = _plan(dyn, _cfg(**off), batch=2, seed=3, memory=mem, actor=actor)
+    b = _plan(dyn, _cfg(**off, mean_momentum=0.75), batch=2, seed=3, memory=mem, actor=actor)
+    assert torch.equal(a.trace.gmm_means, b.trace.gmm_means)
 
 
 # -- mode averaging (issue 4 acceptance) ------------------------------------------------------

@@ -146,6 +146,9 @@ class PlannerConfig:
     speed_value_steps: int = 0
     speed_value_cost: float = 0.0  # the value fades linearly to 0 at this predicted C (0: no fading)
     speed_value_range: tuple[float, float] = (10.0, 30.0)  # [v_min, v_max]: the env's reward.speed_range
+    # the final GMM's means are pulled toward the memory expert's shifted means of the previous
+    # decision: mu <- (1 - m) mu + m mu_shifted (0: off; docs/PLANNER.md "Mean momentum")
+    mean_momentum: float = 0.0
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -179,6 +182,7 @@ class PlannerConfig:
         check_range("planner.shield_dwell", self.shield_dwell, 0, 1_000)
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
+        check_range("planner.mean_momentum", self.mean_momentum, 0.0, 1.0, hi_open=True)
         lo, hi = (float(v) for v in self.speed_value_range)
         if not 0.0 <= lo < hi:
             raise ConfigError(
@@ -573,6 +577,12 @@ def plan(
 
     # -- receding horizon: evaluate the final GMM's means, pick the plan, U_t -----------------------
     assert gmm is not None
+    if cfg.mean_momentum > 0.0 and cfg.use_memory_expert and memory is not None and mem_gmm.n_components == M:
+        # components keep their identity across decisions (the EM is warm-started from mem_gmm)
+        mom = cfg.mean_momentum
+        pulled = (1.0 - mom) * gmm.means + mom * mem_gmm.means
+        valid = memory.valid.to(dev)[:, None, None]
+        gmm = GMM(gmm.weights, torch.where(valid, pulled, gmm.means), gmm.variances)
     mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
     _, mean_r, mean_c = _rollout(
         dynamics,
