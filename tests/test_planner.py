@@ -336,6 +336,57 @@ def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
     assert not bool(plain.trace.shielded.any()) and plain.trace.shield_left.tolist() == [0, 0]
 
 
+def test_shield_release_brake_keeps_the_shield_on_while_the_rule_expert_still_brakes():
+    # a hard brake triggers the shield; then a leader far enough for mild braking (-0.31 > -0.6)
+    dyn = PointDynamics(lambda p, a: a[..., 0])
+    rule = RuleExpert()
+
+    def obs_of(*neighbours):
+        return torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=list(neighbours))).float()[None]
+
+    close, mild, free = obs_of((12.0, 0.0, -10.0)), obs_of((50.0, 0.0, -1.0)), obs_of()
+    assert -0.6 < float(rule(mild)[0, 0]) < -0.2 < 0.0 < float(rule(free)[0, 0])
+
+    def shield_steps(cfg, sequence):
+        left, out = None, []
+        for o in sequence:
+            res = _plan(dyn, cfg, obs=o, rule=rule, shield_left=left)
+            left = res.trace.shield_left
+            out.append(bool(res.trace.shielded[0]))
+            if out[-1]:
+                assert torch.allclose(res.action[0], rule(o)[0].float().clamp(-1, 1))
+        return out
+
+    base = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
+    sequence = [close] + [mild] * 4 + [free] * 3
+    held = shield_steps(_cfg(**base, shield_release_brake=0.2), sequence)
+    assert held == [True] * 5 + [True, True, False]  # on through the mild braking, then 2 dwell steps
+    plain = shield_steps(_cfg(**base), sequence)
+    assert plain == [True, True, True] + [False] * 5
+    # the release only holds a shield that is on: mild braking alone never starts it
+    assert shield_steps(_cfg(**base, shield_release_brake=0.2), [mild] * 3) == [False] * 3
+
+
+def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_cheap():
+    # the plan accelerates hard (reward = acceleration); the shield's free-road action is +0.31
+    dyn = PointDynamics(lambda p, a: a[..., 0])
+    rule = RuleExpert()
+    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
+    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
+    base = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
+    for threshold, expected in [(0.05, [True] * 6), (10.0, [True, True, True, False, False, False])]:
+        cfg = _cfg(**base, shield_release_switch=threshold)
+        left, out = None, []
+        for o in [close] + [free] * 5:
+            res = _plan(dyn, cfg, obs=o[None], rule=rule, shield_left=left)
+            left = res.trace.shield_left
+            out.append(bool(res.trace.shielded[0]))
+            if not out[-1]:  # handed back: the plan's first action, far from the shield's
+                jolt = (res.action[0] - rule(free[None])[0]).abs() @ torch.tensor([0.2, 1.0])
+                assert float(jolt) > 0.05
+        assert out == expected, (threshold, out)
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
@@ -347,6 +398,11 @@ def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
         (dict(shield_budget=-1.0), "shield_budget"),
         (dict(shield_brake=1.5), "shield_brake"),
         (dict(shield_dwell=-1), "shield_dwell"),
+        (dict(shield_release_brake=1.5), "shield_release_brake"),
+        (dict(shield_release_brake=-0.1), "shield_release_brake"),
+        (dict(shield_release_switch=-0.1), "shield_release_switch"),
+        (dict(infeasible_action="rule", shield_release_brake=0.3), "shield_release_brake.*shield_dwell"),
+        (dict(shield_dwell=5, shield_release_switch=0.2), "shield_release_switch.*infeasible_action"),
         (dict(speed_value_steps=-1), "speed_value_steps"),
         (dict(speed_value_cost=-0.1), "speed_value_cost"),
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),

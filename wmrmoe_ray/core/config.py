@@ -272,6 +272,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             # AER minus IDM-MOBIL's paired -14.8 / -17.0 / -20.1 -> -5.8 / -7.1 / -4.1;
             # docs/TRAINING.md "Shield dwell")
             "shield_dwell": 5,
+            # the shield hands back to the plan only once the rule expert brakes no harder than
+            # -0.3 and the switch costs at most 0.2 of comfort: the switches carried half the comfort
+            # cost at high density (eval-only on runs/e6, seed bank 1, 32 eps: comfort -12.8 / -14.8
+            # -> -9.5 / -10.9 at medium / high, AER paired -1.4 / +1.9 / +3.5; docs/TRAINING.md
+            # "Shield release")
+            "shield_release_brake": 0.3,
+            "shield_release_switch": 0.2,
             "comfort_weight": 1.0,
             "comfort_steps": 1,
             "action_smoothing": [0.5, 0.5],

@@ -2,8 +2,9 @@
 
 Split from :mod:`wmrmoe_ray.core.planner`, which calls :func:`executed_action` once per decision
 after planning; the settings are the planner's (``infeasible_action``, ``shield_budget``,
-``shield_brake``, ``shield_dwell``, ``shield_hold``, ``shield_hold_steer``, ``action_smoothing``;
-docs/PLANNER.md, from "Rule shield" to "Action hold").
+``shield_brake``, ``shield_dwell``, ``shield_release_brake``, ``shield_release_switch``,
+``shield_hold``, ``shield_hold_steer``, ``action_smoothing``; docs/PLANNER.md, from "Rule shield"
+to "Action hold").
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def executed_action(
     with ``shield_hold``); ``shielded`` (B,) and the shield's dwell steps left after this one (B,).
 
     The shield acts where it triggers (plan cost above its budget, or the rule expert braking
-    harder than ``shield_brake``) and, with ``shield_dwell = n``, on the n steps after a trigger."""
+    harder than ``shield_brake``) and, with ``shield_dwell = n``, on the n steps after a trigger;
+    while it is on, ``shield_release_*`` conditions re-arm the dwell as a trigger would."""
     if any(cfg.action_smoothing) and prev_action is not None:
         last = prev_action.to(first.device, first.dtype)
         keep = 1.0 - torch.tensor(cfg.action_smoothing, device=first.device, dtype=first.dtype)
@@ -57,7 +59,14 @@ def executed_action(
         if cfg.shield_dwell > 0:
             before = left if shield_left is None else shield_left.to(first.device).long().reshape(B)
             shielded = trigger | (before > 0)
-            left = torch.where(trigger, cfg.shield_dwell, (before - 1).clamp(min=0))
+            rearm = trigger
+            if cfg.shield_release_brake > 0.0:  # hysteresis: on while the rule expert still brakes
+                rearm = rearm | (shielded & (safe[:, 0] < -cfg.shield_release_brake))
+            if cfg.shield_release_switch > 0.0:  # on while handing back to the plan would jolt
+                w = torch.tensor(cfg.comfort_action_weights, device=first.device, dtype=first.dtype)
+                jolt = (action - safe).abs() @ w
+                rearm = rearm | (shielded & (jolt > cfg.shield_release_switch))
+            left = torch.where(rearm, cfg.shield_dwell, (before - 1).clamp(min=0))
         if cfg.shield_hold:
             safe = hold(safe)
         elif cfg.shield_hold_steer:
