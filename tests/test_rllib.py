@@ -238,6 +238,31 @@ def test_runners_get_the_global_env_step_count_without_a_state_sync(ray_local, t
         resumed.stop()
 
 
+def test_a_long_learner_catch_up_reports_its_progress_in_tenths(ray_local, monkeypatch):
+    from wmrmoe_ray.rllib.algorithm import WMRMoE
+
+    monkeypatch.setattr(WMRMoE, "CATCH_UP_REPORT", 10)
+    # half a CPU: the module fixture's runner holds one of the test runtime's two
+    algo = build({"training": {"prefill_steps": 16, "training_ratio": 16.0}}, cpus_per_runner=0.5)
+    try:
+        messages: list[str] = []
+        algo.progress = messages.append
+        for _ in range(5):  # until the replay holds a full sequence: the catch-up
+            result = algo.train()
+            if result["wmrmoe/updates_this_iter"] > 0:
+                break
+        owed = int(result["wmrmoe/updates_this_iter"])
+        assert owed >= 10, result["wmrmoe/env_steps"]
+        assert len(messages) == 10 and messages[-1].startswith(f"learner catch-up: {owed}/{owed} updates")
+        assert all(" s left)" in m for m in messages)
+        monkeypatch.setattr(WMRMoE, "CATCH_UP_REPORT", 10_000)
+        messages.clear()
+        algo.train()
+        assert messages == []  # the updates of an ordinary iteration are not reported
+    finally:
+        algo.stop()
+
+
 def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local):
     """num_env_runners=0: nothing to pipeline; the local runner samples one fragment per iteration."""
     algo = build(runners=0, overlap_sampling=True)

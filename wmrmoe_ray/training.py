@@ -300,6 +300,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
     try:
         algo = build_config(method, env_cfg, args).build_algo()
+        if not args.quiet:
+            algo.progress = lambda msg: print(msg, file=sys.stderr, flush=True)
         if args.resume:
             algo.restore_from_path(str(ckpt.resolve()))
             print(

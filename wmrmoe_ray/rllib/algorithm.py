@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -174,6 +175,10 @@ class WMRMoEConfig(AlgorithmConfig):
 
 
 class WMRMoE(Algorithm):
+    # an iteration that owes at least this many learner updates (the catch-up after the prefill:
+    # 2 500 in the cpu preset, minutes on a CPU) reports them in tenths through ``progress``
+    CATCH_UP_REPORT = 500
+
     @classmethod
     def get_default_config(cls) -> WMRMoEConfig:
         return WMRMoEConfig()
@@ -195,6 +200,8 @@ class WMRMoE(Algorithm):
         self._env_steps = 0
         self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0}
         self._recent_disc_cost: list[float] = []
+        # where a long catch-up reports (``wmrmoe train`` prints to stderr unless --quiet)
+        self.progress: Callable[[str], None] | None = None
 
     # -- one iteration -------------------------------------------------------------------
     def training_step(self) -> None:
@@ -230,7 +237,8 @@ class WMRMoE(Algorithm):
                 float(np.mean(self._recent_disc_cost)) if self._recent_disc_cost else None
             ),
         }
-        for _ in range(max(owed, 0)):
+        report = self.progress if owed >= self.CATCH_UP_REPORT else None
+        for i in range(max(owed, 0)):
             batch = self.replay.sample(
                 B,
                 T,
@@ -242,6 +250,12 @@ class WMRMoE(Algorithm):
             )
             self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
             self._updates_done += 1
+            if report is not None and (i + 1) * 10 // owed > i * 10 // owed:  # a tenth done
+                rate = (i + 1) / max(time.perf_counter() - t0, 1e-9)
+                report(
+                    f"learner catch-up: {i + 1}/{owed} updates ({rate:.1f}/s, about "
+                    f"{(owed - i - 1) / rate:.0f} s left)"
+                )
         learn_s = time.perf_counter() - t0
         if owed > 0:
             self.env_runner_group.sync_weights(
