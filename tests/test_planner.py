@@ -363,6 +363,9 @@ def test_shield_release_brake_keeps_the_shield_on_while_the_rule_expert_still_br
     assert held == [True] * 5 + [True, True, False]  # on through the mild braking, then 2 dwell steps
     plain = shield_steps(_cfg(**base), sequence)
     assert plain == [True, True, True] + [False] * 5
+    # without dwell the release does nothing (switching the dwell off switches it off too)
+    no_dwell = dict(base, shield_dwell=0, shield_release_brake=0.2)
+    assert shield_steps(_cfg(**no_dwell), sequence) == [True] + [False] * 7
     # the release only holds a shield that is on: mild braking alone never starts it
     assert shield_steps(_cfg(**base, shield_release_brake=0.2), [mild] * 3) == [False] * 3
 
@@ -401,8 +404,6 @@ def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_c
         (dict(shield_release_brake=1.5), "shield_release_brake"),
         (dict(shield_release_brake=-0.1), "shield_release_brake"),
         (dict(shield_release_switch=-0.1), "shield_release_switch"),
-        (dict(infeasible_action="rule", shield_release_brake=0.3), "shield_release_brake.*shield_dwell"),
-        (dict(shield_dwell=5, shield_release_switch=0.2), "shield_release_switch.*infeasible_action"),
         (dict(speed_value_steps=-1), "speed_value_steps"),
         (dict(speed_value_cost=-0.1), "speed_value_cost"),
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),

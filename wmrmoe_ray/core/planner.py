@@ -142,7 +142,8 @@ class PlannerConfig:
     # that trigger it); against chattering between plan and shield (docs/PLANNER.md "Dwell")
     shield_dwell: int = 0
     # hysteresis on the brake trigger: while the shield is on, the rule expert braking below
-    # -shield_release_brake re-arms the dwell (0: off; docs/PLANNER.md "Release")
+    # -shield_release_brake re-arms the dwell (0: off; like the other shield_* settings it acts
+    # only with infeasible_action = "rule", and only with shield_dwell > 0; docs/PLANNER.md "Release")
     shield_release_brake: float = 0.0
     # the shield is released only where the switch is cheap: while on, a plan whose first action
     # differs from the shield's by more than this comfort cost (w_a |da| + w_s |ds|) re-arms the
@@ -190,12 +191,6 @@ class PlannerConfig:
         check_range("planner.shield_dwell", self.shield_dwell, 0, 1_000)
         check_range("planner.shield_release_brake", self.shield_release_brake, 0.0, 1.0)
         check_range("planner.shield_release_switch", self.shield_release_switch, 0.0)
-        for name in ("shield_release_brake", "shield_release_switch"):
-            if getattr(self, name) > 0.0 and (self.shield_dwell == 0 or self.infeasible_action != "rule"):
-                raise ConfigError(
-                    f"planner.{name} holds the rule shield on through its dwell: it needs "
-                    "infeasible_action = 'rule' and shield_dwell > 0 (e.g. 5), or set it to 0."
-                )
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
         check_range("planner.mean_momentum", self.mean_momentum, 0.0, 1.0, hi_open=True)
