@@ -336,57 +336,55 @@ def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
     assert not bool(plain.trace.shielded.any()) and plain.trace.shield_left.tolist() == [0, 0]
 
 
+def _ego_obs(*neighbours):
+    return torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=list(neighbours))).float()[None]
+
+
+_SHIELD_BASE = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
+
+
+def _shield_steps(cfg, sequence, on_step=None):
+    """Plan along a sequence of (1, D) observations with the dwell carried; shielded per step.
+    The plan's reward is its acceleration (it accelerates hard), no cost: only the shield brakes."""
+    dyn, rule = PointDynamics(lambda p, a: a[..., 0]), RuleExpert()
+    left, out = None, []
+    for o in sequence:
+        res = _plan(dyn, cfg, obs=o, rule=rule, shield_left=left)
+        left = res.trace.shield_left
+        out.append(bool(res.trace.shielded[0]))
+        if out[-1]:
+            assert torch.allclose(res.action[0], rule(o)[0].float().clamp(-1, 1))
+        elif on_step is not None:
+            on_step(res, rule(o)[0].float().clamp(-1, 1))
+    return out
+
+
 def test_shield_release_brake_keeps_the_shield_on_while_the_rule_expert_still_brakes():
     # a hard brake triggers the shield; then a leader far enough for mild braking (-0.31 > -0.6)
-    dyn = PointDynamics(lambda p, a: a[..., 0])
+    close, mild, free = _ego_obs((12.0, 0.0, -10.0)), _ego_obs((50.0, 0.0, -1.0)), _ego_obs()
     rule = RuleExpert()
-
-    def obs_of(*neighbours):
-        return torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=list(neighbours))).float()[None]
-
-    close, mild, free = obs_of((12.0, 0.0, -10.0)), obs_of((50.0, 0.0, -1.0)), obs_of()
     assert -0.6 < float(rule(mild)[0, 0]) < -0.2 < 0.0 < float(rule(free)[0, 0])
-
-    def shield_steps(cfg, sequence):
-        left, out = None, []
-        for o in sequence:
-            res = _plan(dyn, cfg, obs=o, rule=rule, shield_left=left)
-            left = res.trace.shield_left
-            out.append(bool(res.trace.shielded[0]))
-            if out[-1]:
-                assert torch.allclose(res.action[0], rule(o)[0].float().clamp(-1, 1))
-        return out
-
-    base = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
     sequence = [close] + [mild] * 4 + [free] * 3
-    held = shield_steps(_cfg(**base, shield_release_brake=0.2), sequence)
+    held = _shield_steps(_cfg(**_SHIELD_BASE, shield_release_brake=0.2), sequence)
     assert held == [True] * 5 + [True, True, False]  # on through the mild braking, then 2 dwell steps
-    plain = shield_steps(_cfg(**base), sequence)
-    assert plain == [True, True, True] + [False] * 5
+    assert _shield_steps(_cfg(**_SHIELD_BASE), sequence) == [True, True, True] + [False] * 5
     # without dwell the release does nothing (switching the dwell off switches it off too)
-    no_dwell = dict(base, shield_dwell=0, shield_release_brake=0.2)
-    assert shield_steps(_cfg(**no_dwell), sequence) == [True] + [False] * 7
+    no_dwell = dict(_SHIELD_BASE, shield_dwell=0, shield_release_brake=0.2)
+    assert _shield_steps(_cfg(**no_dwell), sequence) == [True] + [False] * 7
     # the release only holds a shield that is on: mild braking alone never starts it
-    assert shield_steps(_cfg(**base, shield_release_brake=0.2), [mild] * 3) == [False] * 3
+    assert _shield_steps(_cfg(**_SHIELD_BASE, shield_release_brake=0.2), [mild] * 3) == [False] * 3
 
 
 def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_cheap():
-    # the plan accelerates hard (reward = acceleration); the shield's free-road action is +0.31
-    dyn = PointDynamics(lambda p, a: a[..., 0])
-    rule = RuleExpert()
-    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
-    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
-    base = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
+    # the plan accelerates hard; the shield's free-road action is +0.31, so a hand-back jolts
+    close, free = _ego_obs((12.0, 0.0, -10.0)), _ego_obs()
+
+    def jolts(res, shield_action):  # handed back: the plan's first action, far from the shield's
+        assert float((res.action[0] - shield_action).abs() @ torch.tensor([0.2, 1.0])) > 0.05
+
+    sequence = [close] + [free] * 5
     for threshold, expected in [(0.05, [True] * 6), (10.0, [True, True, True, False, False, False])]:
-        cfg = _cfg(**base, shield_release_switch=threshold)
-        left, out = None, []
-        for o in [close] + [free] * 5:
-            res = _plan(dyn, cfg, obs=o[None], rule=rule, shield_left=left)
-            left = res.trace.shield_left
-            out.append(bool(res.trace.shielded[0]))
-            if not out[-1]:  # handed back: the plan's first action, far from the shield's
-                jolt = (res.action[0] - rule(free[None])[0]).abs() @ torch.tensor([0.2, 1.0])
-                assert float(jolt) > 0.05
+        out = _shield_steps(_cfg(**_SHIELD_BASE, shield_release_switch=threshold), sequence, jolts)
         assert out == expected, (threshold, out)
 
 
