@@ -9,7 +9,7 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
 @pytest.fixture(scope="module")
 def ray_local():
-    """A local Ray runtime for one test module (module scope: test_cluster.py runs `ray stop`)."""
+    """A local Ray runtime of its own for one test module."""
     import ray
 
     if not ray.is_initialized():

@@ -22,6 +22,40 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 BIN = pathlib.Path(sys.executable).parent
 
 
+def _stop_nodes(*temp_dirs, grace_s=20.0):
+    """Stop the Ray processes of the nodes started with these ``--temp-dir`` folders, and no others.
+
+    ``ray stop --force`` would stop every Ray cluster on the machine (a training run beside the
+    suite included); every process of a node names its temp dir on its command line.
+    """
+    marks = [str(d) for d in temp_dirs]
+
+    def ours():
+        pids = []
+        for proc in pathlib.Path("/proc").iterdir():
+            if not proc.name.isdigit() or int(proc.name) == os.getpid():
+                continue
+            try:
+                cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if any(m in cmd for m in marks):
+                pids.append(int(proc.name))
+        return pids
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in ours():
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.time() + grace_s
+        while time.time() < deadline and ours():
+            time.sleep(0.5)
+    left = ours()
+    assert not left, f"Ray processes of {marks} still running after SIGKILL: {left}"
+
+
 def free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -45,7 +79,8 @@ def cluster(tmp_path_factory):
             [str(BIN / "ray"), *args], env=env, capture_output=True, text=True, check=check, timeout=180, **kw
         )
 
-    subprocess.run([str(BIN / "ray"), "stop", "--force"], env=env, capture_output=True, timeout=120)
+    # every node has its own temp dir, so that teardown stops these nodes only (_stop_nodes)
+    head_tmp = tempfile.mkdtemp(prefix="rh", dir="/tmp")
     ray("get-auth-token", "--generate")
     ray(
         "start",
@@ -57,6 +92,7 @@ def cluster(tmp_path_factory):
         "--dashboard-host=127.0.0.1",
         f"--dashboard-port={dash}",
         "--disable-usage-stats",
+        f"--temp-dir={head_tmp}",
     )
     # The worker node gets its own (short: unix socket paths) temp dir, as a second machine would
     # have: nodes that share one also share runtime_resources/, and each node's runtime-env agent
@@ -74,7 +110,8 @@ def cluster(tmp_path_factory):
     while time.time() < deadline and alive_nodes(env, gcs)[0] < 2:  # the worker registers asynchronously
         time.sleep(2)
     yield {"env": env, "gcs": gcs, "dash": dash, "ray": ray, "home": home}
-    subprocess.run([str(BIN / "ray"), "stop", "--force"], env=env, capture_output=True, timeout=120)
+    _stop_nodes(head_tmp, worker_tmp)
+    shutil.rmtree(head_tmp, ignore_errors=True)
     shutil.rmtree(worker_tmp, ignore_errors=True)
 
 
