@@ -6,7 +6,15 @@ import math
 import pytest
 import torch
 
-from wmrmoe_ray.core.experts import MEMORY, RL, RULE, PlannerMemory, memory_gmm
+from wmrmoe_ray.core.experts import (
+    MEMORY,
+    RL,
+    RULE,
+    PlannerMemory,
+    correlate_in_time,
+    gmm_slot_actions,
+    memory_gmm,
+)
 from wmrmoe_ray.core.gmm import GMM
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
 from wmrmoe_ray.core.planner import PlannerConfig, plan
@@ -407,6 +415,8 @@ def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_c
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),
         (dict(mean_momentum=1.0), "mean_momentum"),
         (dict(mean_momentum=-0.1), "mean_momentum"),
+        (dict(noise_correlation=1.0), "noise_correlation"),
+        (dict(noise_correlation=-0.1), "noise_correlation"),
     ],
 )
 def test_shield_and_comfort_settings_are_validated(bad, match):
@@ -590,6 +600,43 @@ def test_mean_momentum_pulls_the_final_means_toward_the_shifted_previous_ones():
     a = _plan(dyn, _cfg(**off), batch=2, seed=3, memory=mem, actor=actor)
     b = _plan(dyn, _cfg(**off, mean_momentum=0.75), batch=2, seed=3, memory=mem, actor=actor)
     assert torch.equal(a.trace.gmm_means, b.trace.gmm_means)
+
+
+def test_correlated_noise_keeps_each_steps_std_and_correlates_steps_by_rho_to_the_lag():
+    z = torch.randn(40_000, 8, 2, generator=torch.Generator().manual_seed(0))
+    assert correlate_in_time(z, 0.0) is z
+    e = correlate_in_time(z, 0.8)
+    assert torch.allclose(e[:, 0], z[:, 0])  # the first step is the first draw
+    assert torch.allclose(e.std(0), torch.ones(8, 2), atol=0.02)
+    for lag in (1, 3):
+        corr = (e[:, lag:] * e[:, :-lag]).mean((0, 1))
+        assert torch.allclose(corr, torch.full((2,), 0.8**lag), atol=0.02), (lag, corr)
+    across = (e[..., 0] * e[..., 1]).mean()  # the action dimensions stay independent
+    assert abs(float(across)) < 0.02
+
+
+def test_correlated_candidates_change_less_from_step_to_step():
+    # one component, std 0.5: white-noise candidates change by E|dx| = 2 * 0.5 / sqrt(pi) per
+    # step, AR(1) ones by sqrt(1 - rho) of that
+    gmm = GMM(torch.ones(1, 1), torch.zeros(1, 1, 10), torch.full((1, 1, 10), 0.25))
+    pos = torch.arange(1, 4001)[None]  # no mean slot
+    change = {}
+    for rho in (0.0, 0.9):
+        x, _ = gmm_slot_actions(gmm, pos, torch.Generator().manual_seed(1), action_dim=2, correlation=rho)
+        change[rho] = float((x.reshape(4000, 5, 2).diff(dim=1)).abs().mean())
+    assert change[0.0] == pytest.approx(1.0 / math.sqrt(math.pi), rel=0.05)
+    assert change[0.9] == pytest.approx(change[0.0] * math.sqrt(0.1), rel=0.08)
+
+
+def test_noise_correlation_makes_the_chosen_plan_smooth_where_only_the_end_point_matters():
+    # reward only at the end point: many sequences reach it, jittery or smooth
+    H = 5
+    dyn = PointDynamics(lambda p, a: -((p - 1.0) ** 2).sum(-1) / H)
+    jitter = {}
+    for rho in (0.0, 0.9):
+        res = _plan(dyn, _cfg(iterations=1, noise_correlation=rho), batch=8, seed=2)
+        jitter[rho] = float(res.trace.plan.diff(dim=1).abs().mean())
+    assert jitter[0.9] < 0.6 * jitter[0.0], jitter
 
 
 # -- mode averaging (issue 4 acceptance) ------------------------------------------------------

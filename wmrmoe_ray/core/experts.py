@@ -168,21 +168,45 @@ def memory_gmm(
     return shifted.select(memory.valid.to(device), prior)
 
 
+def correlate_in_time(z: torch.Tensor, rho: float) -> torch.Tensor:
+    """AR(1) noise along the horizon from standard normals ``z`` (..., H, A).
+
+    ``e_0 = z_0``, ``e_k = rho e_{k-1} + sqrt(1 - rho^2) z_k``: every ``e_k`` is still standard
+    normal (so a GMM's per-step std is kept) and ``corr(e_j, e_k) = rho^|j - k|``. Smooth candidate
+    sequences instead of white noise (the colored noise of iCEM, Pinneri et al. 2020, with an
+    exponential instead of a power-law spectrum); ``rho = 0`` returns ``z`` unchanged.
+    """
+    if rho == 0.0:
+        return z
+    H = z.shape[-2]
+    k = torch.arange(H, device=z.device)
+    lag = k[:, None] - k[None, :]
+    coef = torch.where(
+        lag >= 0, rho ** lag.clamp(min=0).to(z.dtype), torch.zeros((), dtype=z.dtype, device=z.device)
+    )
+    coef[:, 1:] = coef[:, 1:] * (1.0 - rho * rho) ** 0.5  # innovations after the first step
+    return torch.einsum("kj,...ja->...ka", coef, z)
+
+
 def gmm_slot_actions(
-    gmm: GMM, pos: torch.Tensor, generator: torch.Generator
+    gmm: GMM, pos: torch.Tensor, generator: torch.Generator, *, action_dim: int = 1, correlation: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sequences for N candidate slots drawn from ``gmm`` (B, M, D), clipped to [-1, 1].
 
     ``pos`` (B, N) is each slot's position within this GMM's share: slots ``0..M-1`` are the
     component means themselves (deterministic candidates: the warm start), later ones are samples.
     Returns ``(x (B, N, D), component (B, N))``. Every slot draws its random numbers (the unused
-    ones too), so one expert's share does not shift another's random stream.
+    ones too), so one expert's share does not shift another's random stream. ``correlation`` > 0
+    makes each sample's noise AR(1) along the horizon (:func:`correlate_in_time`; ``D = H *
+    action_dim``, step major).
     """
     B, M, D = gmm.means.shape
     N = pos.shape[1]
     drawn = torch.multinomial(gmm.weights.to(generator.device), N, replacement=True, generator=generator)
     drawn = drawn.to(pos.device)
     z = standard_normal((B, N, D), generator, gmm.means)
+    if correlation > 0.0:
+        z = correlate_in_time(z.reshape(B, N, D // action_dim, action_dim), correlation).reshape(B, N, D)
     is_mean = pos < M
     comp = torch.where(is_mean, pos.clamp(max=M - 1), drawn)
     z = torch.where(is_mean[..., None], torch.zeros_like(z), z)

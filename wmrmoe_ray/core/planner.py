@@ -69,6 +69,7 @@ from wmrmoe_ray.core.experts import (
     RULE,
     PlannerMemory,
     RuleProposals,
+    correlate_in_time,
     gmm_slot_actions,
     memory_gmm,
     rl_actions,
@@ -158,6 +159,11 @@ class PlannerConfig:
     # the final GMM's means are pulled toward the memory expert's shifted means of the previous
     # decision: mu <- (1 - m) mu + m mu_shifted (0: off; docs/PLANNER.md "Mean momentum")
     mean_momentum: float = 0.0
+    # the sampled candidates' noise is AR(1) along the horizon with this step-to-step correlation
+    # (GMM samples and the rule expert's noise; per-step std unchanged; 0: white noise);
+    # smooth sequences, so the comfort term can be priced over the whole horizon (docs/PLANNER.md
+    # "Correlated noise")
+    noise_correlation: float = 0.0
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -194,6 +200,7 @@ class PlannerConfig:
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
         check_range("planner.mean_momentum", self.mean_momentum, 0.0, 1.0, hi_open=True)
+        check_range("planner.noise_correlation", self.noise_correlation, 0.0, 1.0, hi_open=True)
         lo, hi = (float(v) for v in self.speed_value_range)
         if not 0.0 <= lo < hi:
             raise ConfigError(
@@ -498,8 +505,9 @@ def plan(
         dtype=dt,
     )
     pos_mem = torch.where(expert0 == MEMORY, pos0, torch.full_like(pos0, mem_gmm.n_components))
-    x_mem, _ = gmm_slot_actions(mem_gmm, pos_mem, generator)
-    rule_noise = standard_normal((B * N, H, A), generator, feat0)
+    rho = cfg.noise_correlation
+    x_mem, _ = gmm_slot_actions(mem_gmm, pos_mem, generator, action_dim=A, correlation=rho)
+    rule_noise = correlate_in_time(standard_normal((B * N, H, A), generator, feat0), rho)
     acts, ret, cost = _rollout(
         dynamics,
         state,
@@ -527,7 +535,7 @@ def plan(
             # -- Stage II (later iterations): sample the refit GMM, labels by lineage -----------
             assert gmm is not None
             pos = torch.arange(N, device=dev).expand(B, N)
-            x, comp = gmm_slot_actions(gmm, pos, generator)
+            x, comp = gmm_slot_actions(gmm, pos, generator, action_dim=A, correlation=rho)
             probs = torch.gather(comp_label, 1, comp[..., None].expand(B, N, N_EXPERTS))
             labels = torch.multinomial(
                 probs.reshape(B * N, N_EXPERTS).to(generator.device), 1, generator=generator
