@@ -279,8 +279,14 @@ PRESETS: dict[str, dict[str, Any]] = {
             # "Shield release")
             "shield_release_brake": 0.3,
             "shield_release_switch": 0.2,
-            "comfort_weight": 1.0,
-            "comfort_steps": 1,
+            # AR(1) candidate noise (rho 0.9) with the comfort term priced over the whole horizon
+            # at weight 2 (white-noise candidates made that term rank their own jitter): eval-only
+            # on runs/e8, AER minus IDM-MOBIL's paired, seed bank 1 (32 eps) -4.7 / -0.3 / +2.9 ->
+            # +4.8 / +2.8 / +2.6, bank 2 (48 eps) +1.2 / -0.6 / +3.8 -> -1.7 / +0.3 / +7.0
+            # (docs/TRAINING.md "Correlated noise")
+            "noise_correlation": 0.9,
+            "comfort_weight": 2.0,
+            "comfort_steps": 0,
             "action_smoothing": [0.5, 0.5],
         },
         "router": {"hidden": 32},
