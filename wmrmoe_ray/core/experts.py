@@ -181,9 +181,7 @@ def correlate_in_time(z: torch.Tensor, rho: float) -> torch.Tensor:
     H = z.shape[-2]
     k = torch.arange(H, device=z.device)
     lag = k[:, None] - k[None, :]
-    coef = torch.where(
-        lag >= 0, rho ** lag.clamp(min=0).to(z.dtype), torch.zeros((), dtype=z.dtype, device=z.device)
-    )
+    coef = torch.tril(rho ** lag.clamp(min=0).to(z.dtype))  # rho^(k - j) for j <= k
     coef[:, 1:] = coef[:, 1:] * (1.0 - rho * rho) ** 0.5  # innovations after the first step
     return torch.einsum("kj,...ja->...ka", coef, z)
 
@@ -205,8 +203,7 @@ def gmm_slot_actions(
     drawn = torch.multinomial(gmm.weights.to(generator.device), N, replacement=True, generator=generator)
     drawn = drawn.to(pos.device)
     z = standard_normal((B, N, D), generator, gmm.means)
-    if correlation > 0.0:
-        z = correlate_in_time(z.reshape(B, N, D // action_dim, action_dim), correlation).reshape(B, N, D)
+    z = correlate_in_time(z.reshape(B, N, D // action_dim, action_dim), correlation).reshape(B, N, D)
     is_mean = pos < M
     comp = torch.where(is_mean, pos.clamp(max=M - 1), drawn)
     z = torch.where(is_mean[..., None], torch.zeros_like(z), z)
