@@ -628,13 +628,18 @@ def test_correlated_candidates_change_less_from_step_to_step():
     assert change[0.9] == pytest.approx(change[0.0] * math.sqrt(0.1), rel=0.08)
 
 
-def test_noise_correlation_makes_the_chosen_plan_smooth_where_only_the_end_point_matters():
-    # reward only at the end point: many sequences reach it, jittery or smooth
+@pytest.mark.parametrize("expert", ["memory", "rule"])
+def test_noise_correlation_makes_the_chosen_plan_smooth_where_only_the_end_point_matters(expert):
+    # reward only at the end point: many sequences reach it, jittery or smooth; the memory expert's
+    # GMM samples and the rule expert's noise (around a constant rule action here) are both AR(1)
     H = 5
     dyn = PointDynamics(lambda p, a: -((p - 1.0) ** 2).sum(-1) / H)
+    only = dict(use_memory_expert=expert == "memory", use_rule_expert=expert == "rule")
     jitter = {}
     for rho in (0.0, 0.9):
-        res = _plan(dyn, _cfg(iterations=1, noise_correlation=rho), batch=8, seed=2)
+        res = _plan(
+            dyn, _cfg(iterations=1, noise_correlation=rho, **only), batch=8, seed=2, rule=RuleExpert()
+        )
         jitter[rho] = float(res.trace.plan.diff(dim=1).abs().mean())
     assert jitter[0.9] < 0.6 * jitter[0.0], jitter
 
