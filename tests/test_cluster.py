@@ -1,5 +1,6 @@
 """A real two-node Ray cluster on loopback (token auth on), `ray job submit`, and sweep resume."""
 
+import contextlib
 import json
 import os
 import pathlib
@@ -45,10 +46,8 @@ def _stop_nodes(*temp_dirs, grace_s=20.0):
 
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in ours():
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
         deadline = time.time() + grace_s
         while time.time() < deadline and ours():
             time.sleep(0.5)
