@@ -10,7 +10,8 @@ deterministic or take ``generator=`` in ``img_step``), and never modifies its in
 - Stage II: N sequences from the experts' mixture (eq. mixture_dist), rolled out H steps in
   parallel through the dynamics; ``R = sum_k gamma^k alive_k r_k``, ``C = sum_k gamma_c^k alive_k c_k``
   with ``alive_k = prod_{j<k} cont_j`` (the step that ends an episode still counts its reward and
-  cost: a collision's cost is paid). Iterations after the first sample the refit GMM.
+  cost: a collision's cost is paid). Iterations after the first sample the refit GMM. Sampled
+  noise is white, or AR(1) along the horizon with ``noise_correlation`` (docs/PLANNER.md).
 - Stage III: feasible iff ``C <= d_H``; elites = the E best returns among the feasible; when fewer
   than E are feasible, the E lowest costs (SafeDreamer's rule), traced as ``fallback``.
 - Stage IV: EM refit of an M-component diagonal GMM on the elites (warm-started from the previous
