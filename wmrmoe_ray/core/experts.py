@@ -187,16 +187,16 @@ def correlate_in_time(z: torch.Tensor, rho: float) -> torch.Tensor:
 
 
 def gmm_slot_actions(
-    gmm: GMM, pos: torch.Tensor, generator: torch.Generator, *, action_dim: int = 1, correlation: float = 0.0
+    gmm: GMM, pos: torch.Tensor, generator: torch.Generator, *, action_dim: int, correlation: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sequences for N candidate slots drawn from ``gmm`` (B, M, D), clipped to [-1, 1].
 
     ``pos`` (B, N) is each slot's position within this GMM's share: slots ``0..M-1`` are the
     component means themselves (deterministic candidates: the warm start), later ones are samples.
     Returns ``(x (B, N, D), component (B, N))``. Every slot draws its random numbers (the unused
-    ones too), so one expert's share does not shift another's random stream. ``correlation`` > 0
-    makes each sample's noise AR(1) along the horizon (:func:`correlate_in_time`; ``D = H *
-    action_dim``, step major).
+    ones too), so one expert's share does not shift another's random stream. ``D = H * action_dim``
+    (step major); ``correlation`` > 0 makes each sample's noise AR(1) along the horizon
+    (:func:`correlate_in_time`).
     """
     B, M, D = gmm.means.shape
     N = pos.shape[1]
