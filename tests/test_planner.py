@@ -396,10 +396,33 @@ def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_c
         assert out == expected, (threshold, out)
 
 
+def test_accel_envelope_caps_the_plans_acceleration_at_the_rule_experts_plus_the_margin():
+    # the plan accelerates hard (its reward is its acceleration, no cost); behind a leader the rule
+    # expert brakes mildly (-0.31), on a free road it accelerates (+0.31)
+    dyn, rule = PointDynamics(lambda p, a: a[..., 0]), RuleExpert()
+    mild, free = _ego_obs((50.0, 0.0, -1.0)), _ego_obs()
+    obs = torch.cat([mild, free])
+    safe = rule(obs).float().clamp(-1, 1)
+    base = dict(infeasible_action="rule", cost_budget=1.0)
+    plain = _plan(dyn, _cfg(**base), batch=2, obs=obs, rule=rule)
+    assert not bool(plain.trace.shielded.any()) and bool((plain.action[:, 0] > safe[:, 0] + 0.3).all())
+    res = _plan(dyn, _cfg(**base, accel_envelope=0.3), batch=2, obs=obs, rule=rule)
+    assert not bool(res.trace.shielded.any())
+    assert torch.allclose(res.action[:, 0], safe[:, 0] + 0.3)  # capped, not shielded
+    assert torch.equal(res.action[:, 1], plain.action[:, 1])  # steering untouched
+    assert torch.equal(res.trace.plan, plain.trace.plan)  # the plan itself is the same
+    # a plan below the cap keeps its own acceleration
+    slow = PointDynamics(lambda p, a: -a[..., 0])
+    low = _plan(slow, _cfg(**base, accel_envelope=0.3), batch=2, obs=obs, rule=rule)
+    assert torch.equal(low.action, _plan(slow, _cfg(**base), batch=2, obs=obs, rule=rule).action)
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
         (dict(infeasible_action="brake"), "infeasible_action"),
+        (dict(accel_envelope=-0.1), "accel_envelope"),
+        (dict(accel_envelope=0.3), "infeasible_action='rule'"),
         (dict(comfort_weight=-1.0), "comfort_weight"),
         (dict(comfort_action_weights=(0.2,)), "comfort_action_weights"),
         (dict(action_smoothing=(0.5, 1.0)), "action_smoothing"),

@@ -141,9 +141,26 @@ def test_commit_offset_completes_a_begun_lane_change_when_safe():
     assert int(commit.decide(edge)[1]) == L.lanes_count - 1
 
 
+def test_heading_lookahead_brakes_for_the_leader_of_the_lane_the_heading_drifts_into():
+    # the low-density crash of runs/e10 (seed 1001000011): the plan steers from lane 1 toward lane 0
+    # at 33 m/s, where a car 16 m ahead is 11.6 m/s slower; lane 1 is free ahead
+    look = RuleExpert(L, RuleExpertConfig(heading_lookahead=1.0))
+
+    def acc(expert, heading, dy=-3.0):
+        obs = make_obs(L, ego_y=3.0, ego_v=33.0, heading=heading, neighbours=[(16.0, dy, -11.6)])
+        return float(expert.decide(torch.as_tensor(obs))[0][0])
+
+    assert acc(EXPERT, -0.08) > -0.6  # its own lane is free: the plain rule barely brakes
+    assert acc(look, -0.08) < -0.9  # heading into lane 0 within 1 s: brakes for its leader
+    assert acc(look, +0.08) == pytest.approx(acc(EXPERT, +0.08))  # heading back to its lane centre
+    assert acc(look, -0.01) == pytest.approx(acc(EXPERT, -0.01))  # not into lane 0 within 1 s
+    # the slow car in lane 2 instead: not the lane the heading drifts into
+    assert acc(look, -0.08, dy=5.0) == pytest.approx(acc(EXPERT, -0.08, dy=5.0))
+
+
 def test_new_rule_options_are_range_checked():
     from wmrmoe_ray.core.strict_config import ConfigError, from_mapping
 
-    for key in ("recentre_kp_lateral", "recentre_kp_heading", "commit_offset"):
+    for key in ("recentre_kp_lateral", "recentre_kp_heading", "commit_offset", "heading_lookahead"):
         with pytest.raises(ConfigError, match=f"rule.{key}"):
             from_mapping(RuleExpertConfig, {key: -1.0}).validate()

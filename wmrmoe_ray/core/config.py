@@ -288,6 +288,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             "comfort_weight": 2.0,
             "comfort_steps": 0,
             "action_smoothing": [0.5, 0.5],
+            # the plan's executed acceleration stays below the rule expert's + 0.4: it accelerated
+            # at +0.8 until the brake trigger fired (onsets: rule -0.6 against executed +0.8, 8 per
+            # medium episode); with the rule's heading look-ahead below, eval-only on runs/e10,
+            # seed bank 1, 32 eps, AER minus IDM-MOBIL's paired -4.9 / -1.1 / +2.9 -> +7.3 / +0.8 /
+            # +8.2, collisions 3 / 0 / 0 -> 0 / 0 / 0 (docs/TRAINING.md "Acceleration envelope")
+            "accel_envelope": 0.4,
         },
         "router": {"hidden": 32},
         # the shield's lane keeping turns the heading back at half highway-env's gain (lane changes
@@ -295,7 +301,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # stop-14 checkpoint, seed bank 1, 32 eps: comfort -12.4 / -14.8 / -17.7 -> -8.7 / -12.9 /
         # -13.7, AER paired +2.7 / -1.5 / +9.5; the main command with it (runs/e5): comfort 2.5-3.3
         # better, efficiency 2.6-3.9 lower (docs/TRAINING.md "Lane keeping with its own gains")
-        "rule": {"recentre_kp_heading": 2.5},
+        # the rule expert also brakes for the leader of the lane the ego's heading carries it into
+        # within 1 s: the low-density collisions of runs/e10 were plans steering at 33-35 m/s into
+        # a lane with a car 10-13 m/s slower 15-20 m ahead (docs/TRAINING.md "Acceleration envelope")
+        "rule": {"recentre_kp_heading": 2.5, "heading_lookahead": 1.0},
         # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
         # ratio; docs/WORLD_MODEL.md: about 3 000 updates give a usable cost model) and 8 000 more
         # before the planner relies on it (measured: with 250-400 updates it drove off the road).

@@ -151,6 +151,11 @@ class PlannerConfig:
     # differs from the shield's by more than this comfort cost (w_a |da| + w_s |ds|) re-arms the
     # dwell (0: off; docs/PLANNER.md "Release")
     shield_release_switch: float = 0.0
+    # the plan's executed acceleration is capped at the rule expert's (on the real observation) plus
+    # this margin (0: off; needs infeasible_action = "rule"): the plan closes in on a leader no
+    # faster than IDM would, so a brake trigger meets a car already easing off (docs/PLANNER.md
+    # "Acceleration envelope")
+    accel_envelope: float = 0.0
     # known efficiency value at the horizon (docs/PLANNER.md): R += gamma^H alive_H
     # sum_{j<K} gamma^j r_effi(v_H), the env's efficiency reward of the decoded final speed held for
     # K = speed_value_steps more steps (0: off)
@@ -198,6 +203,12 @@ class PlannerConfig:
         check_range("planner.shield_dwell", self.shield_dwell, 0, 1_000)
         check_range("planner.shield_release_brake", self.shield_release_brake, 0.0, 1.0)
         check_range("planner.shield_release_switch", self.shield_release_switch, 0.0)
+        check_range("planner.accel_envelope", self.accel_envelope, 0.0, 2.0)
+        if self.accel_envelope > 0.0 and self.infeasible_action != "rule":
+            raise ConfigError(
+                f"planner.accel_envelope={self.accel_envelope} caps the plan's acceleration at the "
+                "rule expert's and needs planner.infeasible_action='rule'; set it, or accel_envelope=0."
+            )
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
         check_range("planner.mean_momentum", self.mean_momentum, 0.0, 1.0, hi_open=True)

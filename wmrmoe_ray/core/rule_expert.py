@@ -66,6 +66,10 @@ class RuleExpertConfig:
     # on that side targets that lane when MOBIL's safety criterion holds there, gain or not
     # (completes a lane change begun by someone else: the planner); 0 = off
     commit_offset: float = 0.0  # [m]
+    # the lane the ego's heading carries it into within this time [s], if not its own, also bounds
+    # its acceleration (IDM behind that lane's leader): a car someone else steers toward a slower
+    # leader brakes for it before it arrives (the planner's lane changes; docs/PLANNER.md); 0 = off
+    heading_lookahead: float = 0.0  # [s]
     std: float = 0.05  # Sigma_eps of eq. pi_R, in normalised action units
 
     def validate(self) -> None:
@@ -82,6 +86,7 @@ class RuleExpertConfig:
             check_range(f"rule.{name}", getattr(self, name), 0.0, lo_open=True)
         for name in ("recentre_kp_lateral", "recentre_kp_heading", "commit_offset"):
             check_range(f"rule.{name}", getattr(self, name), 0.0)
+        check_range("rule.heading_lookahead", self.heading_lookahead, 0.0, 10.0)
         check_range("rule.politeness", self.politeness, 0.0, 1.0)
         check_range("rule.b_safe", self.b_safe, 0.0)
         check_range("rule.std", self.std, 0.0, 1.0, lo_open=True)
@@ -216,6 +221,11 @@ class RuleExpert:
         # -- longitudinal command ----------------------------------------------------------
         a_target = torch.gather(a_lane, 1, target[:, None]).squeeze(1)
         acc = torch.where(target != lane, torch.minimum(a_cur, a_target), a_cur)
+        if cfg.heading_lookahead > 0.0:  # also behind the leader of the lane the heading drifts into
+            y_ahead = y + v * torch.sin(heading) * cfg.heading_lookahead
+            drift = torch.round(y_ahead / w).clamp(0, n_lanes - 1).long()
+            a_drift = torch.gather(a_lane, 1, drift[:, None]).squeeze(1)
+            acc = torch.where(drift != lane, torch.minimum(acc, a_drift), acc)
 
         # -- lateral command: highway-env's steering_control toward the target lane centre --
         v_safe = torch.where(v.abs() > 1e-2, v, torch.full_like(v, 1e-2))

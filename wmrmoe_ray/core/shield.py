@@ -53,6 +53,9 @@ def executed_action(
         assert rule is not None
         trigger = plan_cost > (cfg.shield_budget if cfg.shield_budget > 0.0 else cfg.cost_budget)
         safe = rule(obs).to(first.dtype).clamp(-1.0, 1.0)
+        if cfg.accel_envelope > 0.0:  # the plan accelerates at most this much above the rule expert
+            capped = torch.minimum(action[:, :1], safe[:, :1] + cfg.accel_envelope)
+            action = torch.cat([capped, action[:, 1:]], -1)
         if cfg.shield_brake > 0.0:  # the rule expert brakes hard on the real observation: trust it
             trigger = trigger | (safe[:, 0] < -cfg.shield_brake)
         shielded = trigger
