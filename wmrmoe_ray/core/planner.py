@@ -46,8 +46,9 @@ Decisions where the paper is silent (docs/PLANNER.md):
   shield"); ``comfort_weight`` adds the env's known comfort term of the actions to R;
   ``action_smoothing`` holds the executed action toward the previous one; ``shield_brake`` lets the
   shield act when the rule expert brakes hard; ``speed_value_steps`` adds the env's known efficiency
-  reward of the decoded final speed at the horizon. What is executed (hold, shield, dwell, release)
-  is :func:`wmrmoe_ray.core.shield.executed_action`. ``mean_momentum`` (off everywhere: measured not
+  reward of the decoded final speed at the horizon; ``accel_envelope`` caps the plan's executed
+  acceleration at the rule expert's plus a margin. What is executed (hold, envelope, shield, dwell,
+  release) is :func:`wmrmoe_ray.core.shield.executed_action`. ``mean_momentum`` (off everywhere: measured not
   to help) pulls the final GMM means toward the previous decision's shifted means.
 """
 

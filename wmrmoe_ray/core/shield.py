@@ -3,8 +3,8 @@
 Split from :mod:`wmrmoe_ray.core.planner`, which calls :func:`executed_action` once per decision
 after planning; the settings are the planner's (``infeasible_action``, ``shield_budget``,
 ``shield_brake``, ``shield_dwell``, ``shield_release_brake``, ``shield_release_switch``,
-``shield_hold``, ``shield_hold_steer``, ``action_smoothing``; docs/PLANNER.md, from "Rule shield"
-to "Action hold").
+``shield_hold``, ``shield_hold_steer``, ``action_smoothing``, ``accel_envelope``; docs/PLANNER.md,
+from "Rule shield" to "Action hold").
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ def executed_action(
     obs: torch.Tensor,
     shield_left: torch.Tensor | None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The plan's first action (B, A) held toward ``prev_action``, or the rule shield's (held too
-    with ``shield_hold``); ``shielded`` (B,) and the shield's dwell steps left after this one (B,).
+    """The plan's first action (B, A) held toward ``prev_action`` (its acceleration capped at the
+    rule expert's + ``accel_envelope``), or the rule shield's (held too with ``shield_hold``);
+    ``shielded`` (B,) and the shield's dwell steps left after this one (B,).
 
     The shield acts where it triggers (plan cost above its budget, or the rule expert braking
     harder than ``shield_brake``) and, with ``shield_dwell = n``, on the n steps after a trigger;
