@@ -108,10 +108,26 @@ def cluster(tmp_path_factory):
     deadline = time.time() + 120
     while time.time() < deadline and alive_nodes(env, gcs)[0] < 2:  # the worker registers asynchronously
         time.sleep(2)
+    _wait_for_job_agent(ray, dash)
     yield {"env": env, "gcs": gcs, "dash": dash, "ray": ray, "home": home}
     _stop_nodes(head_tmp, worker_tmp)
     shutil.rmtree(head_tmp, ignore_errors=True)
     shutil.rmtree(worker_tmp, ignore_errors=True)
+
+
+def _wait_for_job_agent(ray, dash, timeout_s=120.0):
+    """Until the head's job agent takes a submission: the dashboard answers before its agent has
+    registered, and a submission then fails with "No available agent to submit job, please try
+    again later" (seen once in a clean-clone CI run)."""
+    deadline = time.time() + timeout_s
+    while True:
+        proc = ray("job", "submit", "--address", f"http://127.0.0.1:{dash}", "--", "true", check=False)
+        if proc.returncode == 0:
+            return
+        out = proc.stdout + proc.stderr
+        if "No available agent" not in out or time.time() > deadline:
+            raise AssertionError(f"the cluster's job server did not take a job:\n{out[-2000:]}")
+        time.sleep(3)
 
 
 def alive_nodes(env, gcs):

@@ -18,7 +18,6 @@ No Ray; one process.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -120,24 +119,11 @@ def render(r: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m wmrmoe_ray.offline.crash_audit", description=__doc__.splitlines()[0]
-    )
-    p.add_argument("--policy", required=True, help="a `wmrmoe train` run directory or checkpoint")
-    p.add_argument("--density", default="medium")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed-bank", type=int, default=0)
-    p.add_argument("--json", help="write the full report here")
-    a = p.parse_args(argv)
-    if a.episodes < 1:
-        p.error("--episodes must be >= 1")
-    from wmrmoe_ray.eval.checkpoint_policy import _is_checkpoint
+    from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
 
-    if not _is_checkpoint(a.policy):
-        p.error(
-            f"--policy {a.policy}: no wmrmoe_policy.pt there or in its checkpoint/; "
-            "give a `wmrmoe train --out` directory."
-        )
+    p = audit_parser("python -m wmrmoe_ray.offline.crash_audit", __doc__ or "", 20, 0)
+    a = p.parse_args(argv)
+    check_audit_args(p, a)
     torch.set_num_threads(1)
     r = audit(a.policy, a.density, a.episodes, a.seed_bank)
     if a.json:

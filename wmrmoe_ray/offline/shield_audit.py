@@ -17,7 +17,6 @@ executed acceleration of the step before. No Ray; one process.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -155,31 +154,17 @@ def render(r: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from wmrmoe_ray.cli import UsageError, parse_assignments
+    from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
 
-    p = argparse.ArgumentParser(
-        prog="python -m wmrmoe_ray.offline.shield_audit", description=__doc__.splitlines()[0]
-    )
-    p.add_argument("--policy", required=True, help="a `wmrmoe train` run directory or checkpoint")
-    p.add_argument("--density", default="medium")
-    p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--seed-bank", type=int, default=1)
+    p = audit_parser("python -m wmrmoe_ray.offline.shield_audit", __doc__ or "", 16, 1)
     p.add_argument(
         "--policy-option",
         action="append",
         metavar="SECTION.KEY=VALUE",
         help="override a setting of the checkpoint's method config, as `wmrmoe eval` does",
     )
-    p.add_argument("--json", help="write the full report here")
     a = p.parse_args(argv)
-    if a.episodes < 1:
-        p.error("--episodes must be >= 1")
-    from wmrmoe_ray.eval.checkpoint_policy import _is_checkpoint
-
-    if not _is_checkpoint(a.policy):
-        p.error(
-            f"--policy {a.policy}: no wmrmoe_policy.pt there or in its checkpoint/; "
-            "give a `wmrmoe train --out` directory."
-        )
+    check_audit_args(p, a)
     try:
         options = parse_assignments(a.policy_option, "--policy-option", "planner.accel_envelope=0.4")
     except UsageError as exc:
