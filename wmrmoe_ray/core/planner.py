@@ -48,8 +48,8 @@ Decisions where the paper is silent (docs/PLANNER.md):
   shield act when the rule expert brakes hard; ``speed_value_steps`` adds the env's known efficiency
   reward of the decoded final speed at the horizon; ``accel_envelope`` caps the plan's executed
   acceleration at the rule expert's plus a margin. What is executed (hold, envelope, shield, dwell,
-  release) is :func:`wmrmoe_ray.core.shield.executed_action`. ``mean_momentum`` (off everywhere: measured not
-  to help) pulls the final GMM means toward the previous decision's shifted means.
+  release) is :func:`wmrmoe_ray.core.shield.executed_action`. ``mean_momentum`` (off everywhere:
+  measured not to help) pulls the final GMM means toward the previous decision's shifted means.
 """
 
 from __future__ import annotations
