@@ -141,6 +141,7 @@ def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
         (["--mode", "async"], "--mode"),
         (["--preset", "cpuu"], "preset"),
         (["--envs-per-runner", "0"], "--envs-per-runner"),
+        (["--rounds", "0"], "--rounds"),
     )
     for argv, match in bad:
         with pytest.raises(SystemExit) as exc:

@@ -65,6 +65,10 @@ def test_compiles_and_reports_namespaced_metrics(trained):
     assert any(k.startswith("env/") for k in runners) and any(k.startswith("planner/") for k in runners)
     assert last["wmrmoe/learner_updates"] > 0 and last["wmrmoe/env_steps"] == 40
     assert np.isfinite(learner["wm/loss"])
+    # sequential sampling: the runners sample only while the driver waits, so their fraction is at
+    # most the driver's (over a span that also counts the time between iterations)
+    util = last["wmrmoe/runner_utilisation"]
+    assert 0.0 < util <= last["wmrmoe/sampling_utilisation"] + 1e-9, last
 
 
 def test_runner_weights_and_lambda_equal_the_learners(trained):
@@ -206,6 +210,11 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         assert all(g > 0 and g % 20 == 0 for g in gained), steps  # whole fragments, every iteration
         assert result["wmrmoe/learner_updates"] > 0
         assert 0.0 < result["wmrmoe/sampling_utilisation"] <= 1.0
+        # the runners' own clock: they sample through the driver's waits and its learning too, so
+        # theirs is the larger fraction (read 0.54 / 0.57 against the driver's 0.29 / 0.33 here,
+        # two runners and the learner on two cores)
+        util = result["wmrmoe/runner_utilisation"]
+        assert result["wmrmoe/sampling_utilisation"] < util <= 1.0 and util > 0.3, result
         calls = algo.env_runner_group.foreach_env_runner(lambda r: r.module.act_calls, local_env_runner=False)
         assert len(calls) == 2 and min(calls) >= 20, calls  # both runners delivered fragments
     finally:

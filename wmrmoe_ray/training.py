@@ -50,6 +50,7 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "iter_s": ("wmrmoe/iter_s",),
     "sampling_utilisation": ("wmrmoe/sampling_utilisation",),
     "learning_utilisation": ("wmrmoe/learning_utilisation",),
+    "runner_utilisation": ("wmrmoe/runner_utilisation",),
 }
 
 

@@ -7,9 +7,11 @@
   ``rounds`` (every runner samples one fragment, the driver waits for all: ``wmrmoe train
   --no-overlap-sampling`` and the ``WMRMoEConfig`` default) and ``pipelined`` (every runner always
   has one fragment request in flight and is asked again as soon as it returns: ``wmrmoe train``'s
-  default); per mode, the runners'
-  busy fraction (time inside ``sample()`` / (runners x wall time)) shows how much of the shortfall
-  from 2x is waiting rather than slower sampling;
+  default); per mode, the runners' busy fraction (time inside ``sample()`` / (runners x wall
+  time)) shows how much of the shortfall from 2x is waiting rather than slower sampling;
+- with ``--mode interleaved`` (or ``all``), the pipelined figures again, measured in alternating
+  1-runner and 2-runner phases on the same two runners (:func:`interleaved`), so that the machine's
+  drift over minutes does not enter the ratio;
 - with ``--envs-per-runner E`` (E > 1), also env steps/s of one runner stepping E envs, whose
   module plans for all of them in one batched call, against one runner with one env (rounds mode);
 - the planner's share of sampling time (time inside ``Agent.step`` / wall time of ``sample()``);
@@ -47,6 +49,17 @@ def _config(preset: str, runners: int, method: dict[str, Any], envs: int = 1) ->
 NO_UPDATES = {"training": {"prefill_steps": 10**9, "planner_start_steps": 10**9}}
 
 
+def _fragment(r: Any) -> tuple[float, int, float, float]:
+    """On an env runner: sample one fragment, planning every step; (seconds, env steps, seconds in
+    the planner, peak RSS MB)."""
+    r.module.force_mode = "plan"  # plan from the first step (weights do not change the cost)
+    a0 = r.module.act_seconds
+    t0 = time.perf_counter()
+    eps = r.sample()
+    dt = time.perf_counter() - t0
+    return dt, sum(len(e) for e in eps), r.module.act_seconds - a0, _peak_rss_mb()
+
+
 def sampling(
     preset: str, runners: int, seconds: float, mode: str = "rounds", envs: int = 1
 ) -> dict[str, float]:
@@ -65,14 +78,7 @@ def sampling(
     try:
         group = algo.env_runner_group
 
-        def one(r: Any) -> tuple[float, int, float, float]:
-            r.module.force_mode = "plan"  # plan from the first step (weights do not change the cost)
-            a0 = r.module.act_seconds
-            t0 = time.perf_counter()
-            eps = r.sample()
-            dt = time.perf_counter() - t0
-            return dt, sum(len(e) for e in eps), r.module.act_seconds - a0, _peak_rss_mb()
-
+        one = _fragment
         group.foreach_env_runner(one, local_env_runner=False)  # warm-up (env creation, first plans)
         steps, act, busy, rss = 0, 0.0, 0.0, 0.0
         per_runner: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
@@ -103,6 +109,99 @@ def sampling(
             "planner_share": act / busy,
             "runner_busy_fraction": busy / (runners * wall),
             "runner_peak_rss_mb": rss,
+        }
+    finally:
+        algo.stop()
+
+
+def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
+    """Pipelined sampling with 1 and with 2 env runners in alternating phases on the same runners.
+
+    The sequential modes measure 1 runner, then 2, a minute or more apart; this machine's speed
+    drifts on that scale (the 1-runner figure read 16 to 21 env steps/s within one hour), which
+    moves their ratio as much as the runners' own scaling does. Here one algorithm holds two
+    runners and runs ``rounds`` rounds of a 1-runner phase (one runner asked, the other idle) and a
+    2-runner phase, ``seconds / rounds`` each, in the order 1-2, 2-1, 1-2, ... (so a steady drift
+    does not favour either) and with the lone runner alternating between the two. Each figure is
+    the steps/s over all its phases (per phase: the sum over runners of steps returned / time from
+    the phase's start to the runner's last return; in-flight fragments are drained between phases,
+    uncounted). The per-round ratios show the spread that remains.
+    """
+    from wmrmoe_ray.rllib.algorithm import fetch_first_ready
+
+    if rounds < 1:
+        raise ValueError(f"rounds={rounds}: give at least 1")
+    phase_s = seconds / rounds
+    algo = _config(preset, 2, NO_UPDATES).build_algo()
+    try:
+        group = algo.env_runner_group
+        group.foreach_env_runner(_fragment, local_env_runner=False)  # warm-up, both runners
+        ids = group.healthy_env_runner_ids()
+
+        def phase(runner_ids: list[int]) -> dict[str, float]:
+            per: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
+            steps, act, busy, rss = 0, 0.0, 0.0, 0.0
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < phase_s:
+                for rid, (dt, n, a, r) in fetch_first_ready(group, _fragment, "bench", runner_ids=runner_ids):
+                    steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
+                    got = per.setdefault(rid, [0.0, 0.0])
+                    got[0] += n
+                    got[1] = time.perf_counter() - t0
+            wall = time.perf_counter() - t0
+            group.fetch_ready_async_reqs(tags="bench", timeout_seconds=None)  # drain, uncounted
+            return {
+                "runners": len(runner_ids),
+                "env_steps": steps,
+                "wall_s": wall,
+                "steps_per_s": sum(n / t for n, t in per.values() if t > 0),
+                "act_s": act,
+                "busy_s": busy,
+                "runner_peak_rss_mb": rss,
+                "runners_returned": len(per),
+            }
+
+        per_round = []
+        for i in range(rounds):
+            lone = [ids[i % len(ids)]]
+            order = (lone, ids) if i % 2 == 0 else (ids, lone)
+            got = {len(p): phase(p) for p in order}
+            per_round.append(
+                {
+                    "steps_per_s_1": got[1]["steps_per_s"],
+                    "steps_per_s_2": got[2]["steps_per_s"],
+                    "ratio": got[2]["steps_per_s"] / max(got[1]["steps_per_s"], 1e-9),
+                    "lone_runner": lone[0],
+                    "runners_returned_1": got[1]["runners_returned"],
+                    "runners_returned_2": got[2]["runners_returned"],
+                    "_phases": got,
+                }
+            )
+
+        def figure(k: int) -> dict[str, float]:
+            ph = [r["_phases"][k] for r in per_round]
+            wall = sum(p["wall_s"] for p in ph)
+            busy = sum(p["busy_s"] for p in ph)
+            return {
+                "runners": k,
+                "envs_per_runner": 1,
+                "mode": "interleaved",
+                "env_steps": sum(p["env_steps"] for p in ph),
+                "wall_s": wall,
+                "steps_per_s": sum(p["steps_per_s"] * p["wall_s"] for p in ph) / wall,
+                "planner_share": sum(p["act_s"] for p in ph) / max(busy, 1e-9),
+                "runner_busy_fraction": busy / (k * wall),
+                "runner_peak_rss_mb": max(p["runner_peak_rss_mb"] for p in ph),
+            }
+
+        one, two = figure(1), figure(2)
+        for r in per_round:
+            del r["_phases"]
+        return {
+            "sampling_1_runner": one,
+            "sampling_2_runners": two,
+            "speedup_2_over_1": two["steps_per_s"] / one["steps_per_s"],
+            "rounds": per_round,
         }
     finally:
         algo.stop()
@@ -200,9 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="measurement time per figure")
     p.add_argument(
         "--mode",
-        choices=("rounds", "pipelined", "both"),
+        choices=("rounds", "pipelined", "interleaved", "both", "all"),
         default="both",
-        help="sampling mode(s) to measure (default both; see the module docstring)",
+        help="sampling mode(s) to measure: both = rounds and pipelined (default), all = these and "
+        "interleaved (see the module docstring)",
+    )
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="interleaved mode: rounds of a 1-runner and a 2-runner phase, --seconds/ROUNDS each (default 3)",
     )
     p.add_argument(
         "--envs-per-runner",
@@ -214,9 +320,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.seconds <= 0:
         p.error(f"--seconds {args.seconds}: give a positive measurement time, e.g. 60")
+    if not 1 <= args.rounds <= 100:
+        p.error(f"--rounds {args.rounds}: give 1 to 100 rounds")
     if not 1 <= args.envs_per_runner <= 64:
         p.error(f"--envs-per-runner {args.envs_per_runner}: give 1 (off) to 64 envs per runner")
-    modes = ("rounds", "pipelined") if args.mode == "both" else (args.mode,)
+    modes = {
+        "both": ("rounds", "pipelined"),
+        "all": ("rounds", "pipelined", "interleaved"),
+    }.get(args.mode, (args.mode,))
     from wmrmoe_ray.core.config import MethodConfig
     from wmrmoe_ray.core.strict_config import ConfigError
 
@@ -234,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sampled = {}
         for mode in modes:
+            if mode == "interleaved":
+                sampled[mode] = interleaved(args.preset, args.seconds, args.rounds)
+                continue
             one = sampling(args.preset, 1, args.seconds, mode)
             two = sampling(args.preset, 2, args.seconds, mode)
             sampled[mode] = {
@@ -274,6 +388,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{one['planner_share']:.2f} / {two['planner_share']:.2f}; runners busy "
                 f"{one['runner_busy_fraction']:.2f} / {two['runner_busy_fraction']:.2f}"
             )
+            if "rounds" in m:
+                ratios = ", ".join(f"{r['ratio']:.2f}" for r in m["rounds"])
+                print(f"  interleaved rounds' ratios: {ratios}")
         if vector is not None:
             one, many = vector["sampling_1_env"], vector["sampling_e_envs"]
             print(

@@ -67,13 +67,19 @@ def _env_steps_setter(steps: int) -> Any:
     return set_steps
 
 
-def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any]]:
-    return runner.sample(), runner.get_metrics()
+def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any], float]:
+    """On an env runner: one fragment, its metrics and the seconds it took to sample."""
+    t0 = time.perf_counter()
+    episodes = runner.sample()
+    return episodes, runner.get_metrics(), time.perf_counter() - t0
 
 
-def fetch_first_ready(group: Any, func: Any, tag: str, timeout_s: float = 1.0) -> list[tuple[int, Any]]:
-    """Ask every idle runner of ``group`` for ``func`` (tag ``tag``), block until one request with
-    that tag is ready, and return the ready ``(runner id, result)`` pairs (empty on a timeout).
+def fetch_first_ready(
+    group: Any, func: Any, tag: str, timeout_s: float = 1.0, runner_ids: list[int] | None = None
+) -> list[tuple[int, Any]]:
+    """Ask every idle runner of ``group`` (or of ``runner_ids``) for ``func`` (tag ``tag``), block
+    until one request with that tag is ready, and return the ready ``(runner id, result)`` pairs
+    (empty on a timeout).
 
     RLlib keeps at most ``max_requests_in_flight_per_env_runner`` = 1 request per runner and tag, so
     a busy runner is not asked again; the tag keeps these apart from RLlib's own asynchronous
@@ -82,7 +88,7 @@ def fetch_first_ready(group: Any, func: Any, tag: str, timeout_s: float = 1.0) -
     small machine, so the first-ready wait reads the refs from RLlib's actor manager (a private
     table: ray is pinned to its minor version in constraints.txt).
     """
-    group.foreach_env_runner_async(func, tag=tag)
+    group.foreach_env_runner_async(func, tag=tag, remote_worker_ids=runner_ids)
     table = group._worker_manager._in_flight_req_to_actor_id
     refs = [ref for ref, (t, _) in table.items() if t == tag]
     if refs:
@@ -198,7 +204,8 @@ class WMRMoE(Algorithm):
         self.stager = EpisodeStager(self.replay, method.expert.gamma_c)
         self._updates_done = 0
         self._env_steps = 0
-        self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0}
+        self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0, "runner_s": 0.0, "span_s": 0.0}
+        self._last_step_end: float | None = None  # pipelined runners sample between iterations too
         self._recent_disc_cost: list[float] = []
         # where a long catch-up reports (``wmrmoe train`` prints to stderr unless --quiet)
         self.progress: Callable[[str], None] | None = None
@@ -207,8 +214,9 @@ class WMRMoE(Algorithm):
     def training_step(self) -> None:
         t_iter = time.perf_counter()
         cfg = self.method_cfg
-        if self.config.overlap_sampling and self.env_runner_group.num_remote_env_runners() > 0:
-            episodes, sample_s = self._collect_ready()
+        runners = self.env_runner_group.num_remote_env_runners()
+        if self.config.overlap_sampling and runners > 0:
+            episodes, sample_s, runner_s = self._collect_ready()
         else:
             t0 = time.perf_counter()
             episodes, runner_metrics = synchronous_parallel_sample(
@@ -219,6 +227,9 @@ class WMRMoE(Algorithm):
                 _return_metrics=True,
             )
             sample_s = time.perf_counter() - t0
+            # sequential: every runner samples within the driver's wait and none outside it, so
+            # this is an upper bound of their busy time (the slowest runner sets the wait)
+            runner_s = sample_s * max(runners, 1)
             self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
         new_steps = self.stager.add_chunks(episodes)
         self._env_steps += new_steps
@@ -262,10 +273,17 @@ class WMRMoE(Algorithm):
                 from_worker_or_learner_group=self.learner_group, inference_only=True
             )
         self._send_env_steps()
-        wall = time.perf_counter() - t_iter
+        end = time.perf_counter()
+        wall = end - t_iter
+        # the runners' clock runs from the previous iteration's end (a pipelined runner goes on
+        # sampling while results are written between iterations), or from this one's start
+        span = end - (t_iter if self._last_step_end is None else self._last_step_end)
+        self._last_step_end = end
         self._busy["sample_s"] += sample_s
         self._busy["learn_s"] += learn_s
         self._busy["wall_s"] += wall
+        for key, value in (("runner_s", runner_s), ("span_s", span)):  # older checkpoints lack them
+            self._busy[key] = self._busy.get(key, 0.0) + value
         self.metrics.log_dict(
             {
                 "wmrmoe/env_steps": self._env_steps,
@@ -278,6 +296,8 @@ class WMRMoE(Algorithm):
                 "wmrmoe/iter_s": wall,
                 "wmrmoe/sampling_utilisation": self._busy["sample_s"] / max(self._busy["wall_s"], 1e-9),
                 "wmrmoe/learning_utilisation": self._busy["learn_s"] / max(self._busy["wall_s"], 1e-9),
+                "wmrmoe/runner_utilisation": self._busy["runner_s"]
+                / max(max(runners, 1) * self._busy["span_s"], 1e-9),
                 "wmrmoe/lambda": self._learner_lambda(),
             },
             window=1,
@@ -295,8 +315,9 @@ class WMRMoE(Algorithm):
         group.foreach_env_runner_async(_env_steps_setter(self._env_steps), tag=STEPS_TAG)
 
     # -- overlapped sampling -------------------------------------------------------------
-    def _collect_ready(self) -> tuple[list[Any], float]:
+    def _collect_ready(self) -> tuple[list[Any], float, float]:
         """The fragments that are ready (waiting for at least one); their runners sample on at once.
+        Returns the episodes, the seconds waited and the seconds the runners took to sample them.
 
         Idle runners are asked before the wait (:func:`fetch_first_ready`; a restarted runner is
         asked again on the next try) and, those that just returned, after it.
@@ -310,11 +331,13 @@ class WMRMoE(Algorithm):
         sample_s = time.perf_counter() - t0
         episodes: list[Any] = []
         runner_metrics = []
-        for _, (eps, metrics) in results:
+        runner_s = 0.0
+        for _, (eps, metrics, seconds) in results:
             episodes.extend(eps)
             runner_metrics.append(metrics)
+            runner_s += seconds
         self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
-        return episodes, sample_s
+        return episodes, sample_s, runner_s
 
     def _learner_lambda(self) -> float:
         learner = getattr(self.learner_group, "_learner", None)
