@@ -60,6 +60,35 @@ def _fragment(r: Any) -> tuple[float, int, float, float]:
     return dt, sum(len(e) for e in eps), r.module.act_seconds - a0, _peak_rss_mb()
 
 
+def _pipelined(group: Any, seconds: float, runner_ids: list[int] | None = None) -> dict[str, Any]:
+    """Pipelined sampling on ``group`` (or only ``runner_ids``) for ``seconds``: each runner is asked
+    for its next fragment as soon as one returns. The rate is the sum over runners of (steps
+    returned / time from the start to its last return); fragments still in flight at the end are
+    drained uncounted, so they neither count nor stretch the clock."""
+    from wmrmoe_ray.rllib.algorithm import fetch_first_ready
+
+    per: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
+    steps, act, busy, rss = 0, 0.0, 0.0, 0.0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for rid, (dt, n, a, r) in fetch_first_ready(group, _fragment, "bench", runner_ids=runner_ids):
+            steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
+            got = per.setdefault(rid, [0.0, 0.0])
+            got[0] += n
+            got[1] = time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    group.fetch_ready_async_reqs(tags="bench", timeout_seconds=None)
+    return {
+        "env_steps": steps,
+        "wall_s": wall,
+        "steps_per_s": sum(n / t for n, t in per.values() if t > 0),
+        "act_s": act,
+        "busy_s": busy,
+        "runner_peak_rss_mb": rss,
+        "runners_returned": len(per),
+    }
+
+
 def sampling(
     preset: str, runners: int, seconds: float, mode: str = "rounds", envs: int = 1
 ) -> dict[str, float]:
@@ -72,33 +101,23 @@ def sampling(
     """
     if mode not in ("rounds", "pipelined"):
         raise ValueError(f"mode={mode!r}: choose 'rounds' or 'pipelined'")
-    from wmrmoe_ray.rllib.algorithm import fetch_first_ready
-
     algo = _config(preset, runners, NO_UPDATES, envs).build_algo()
     try:
         group = algo.env_runner_group
 
-        one = _fragment
-        group.foreach_env_runner(one, local_env_runner=False)  # warm-up (env creation, first plans)
-        steps, act, busy, rss = 0, 0.0, 0.0, 0.0
-        per_runner: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
-        t0 = time.perf_counter()
+        group.foreach_env_runner(_fragment, local_env_runner=False)  # warm-up (env creation, first plans)
         if mode == "rounds":
+            steps, act, busy, rss = 0, 0.0, 0.0, 0.0
+            t0 = time.perf_counter()
             while time.perf_counter() - t0 < seconds:
-                for dt, n, a, r in group.foreach_env_runner(one, local_env_runner=False):
+                for dt, n, a, r in group.foreach_env_runner(_fragment, local_env_runner=False):
                     steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
             wall = time.perf_counter() - t0
             rate = steps / wall
         else:
-            while time.perf_counter() - t0 < seconds:
-                for rid, (dt, n, a, r) in fetch_first_ready(group, one, "bench"):
-                    steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
-                    got = per_runner.setdefault(rid, [0.0, 0.0])
-                    got[0] += n
-                    got[1] = time.perf_counter() - t0
-            wall = time.perf_counter() - t0
-            group.fetch_ready_async_reqs(tags="bench", timeout_seconds=None)  # the last fragments finish
-            rate = sum(n / t for n, t in per_runner.values() if t > 0)
+            got = _pipelined(group, seconds)
+            steps, wall, rate = got["env_steps"], got["wall_s"], got["steps_per_s"]
+            act, busy, rss = got["act_s"], got["busy_s"], got["runner_peak_rss_mb"]
         return {
             "runners": runners,
             "envs_per_runner": envs,
@@ -127,8 +146,6 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
     the phase's start to the runner's last return; in-flight fragments are drained between phases,
     uncounted). The per-round ratios show the spread that remains.
     """
-    from wmrmoe_ray.rllib.algorithm import fetch_first_ready
-
     if rounds < 1:
         raise ValueError(f"rounds={rounds}: give at least 1")
     phase_s = seconds / rounds
@@ -138,34 +155,12 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
         group.foreach_env_runner(_fragment, local_env_runner=False)  # warm-up, both runners
         ids = group.healthy_env_runner_ids()
 
-        def phase(runner_ids: list[int]) -> dict[str, float]:
-            per: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
-            steps, act, busy, rss = 0, 0.0, 0.0, 0.0
-            t0 = time.perf_counter()
-            while time.perf_counter() - t0 < phase_s:
-                for rid, (dt, n, a, r) in fetch_first_ready(group, _fragment, "bench", runner_ids=runner_ids):
-                    steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
-                    got = per.setdefault(rid, [0.0, 0.0])
-                    got[0] += n
-                    got[1] = time.perf_counter() - t0
-            wall = time.perf_counter() - t0
-            group.fetch_ready_async_reqs(tags="bench", timeout_seconds=None)  # drain, uncounted
-            return {
-                "runners": len(runner_ids),
-                "env_steps": steps,
-                "wall_s": wall,
-                "steps_per_s": sum(n / t for n, t in per.values() if t > 0),
-                "act_s": act,
-                "busy_s": busy,
-                "runner_peak_rss_mb": rss,
-                "runners_returned": len(per),
-            }
-
-        per_round = []
+        per_round, phases = [], []  # phases: per round, {runners: that phase's figures}
         for i in range(rounds):
             lone = [ids[i % len(ids)]]
             order = (lone, ids) if i % 2 == 0 else (ids, lone)
-            got = {len(p): phase(p) for p in order}
+            got = {len(p): _pipelined(group, phase_s, runner_ids=p) for p in order}
+            phases.append(got)
             per_round.append(
                 {
                     "steps_per_s_1": got[1]["steps_per_s"],
@@ -174,12 +169,11 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
                     "lone_runner": lone[0],
                     "runners_returned_1": got[1]["runners_returned"],
                     "runners_returned_2": got[2]["runners_returned"],
-                    "_phases": got,
                 }
             )
 
         def figure(k: int) -> dict[str, float]:
-            ph = [r["_phases"][k] for r in per_round]
+            ph = [got[k] for got in phases]
             wall = sum(p["wall_s"] for p in ph)
             busy = sum(p["busy_s"] for p in ph)
             return {
@@ -195,8 +189,6 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
             }
 
         one, two = figure(1), figure(2)
-        for r in per_round:
-            del r["_phases"]
         return {
             "sampling_1_runner": one,
             "sampling_2_runners": two,

@@ -282,8 +282,8 @@ class WMRMoE(Algorithm):
         self._busy["sample_s"] += sample_s
         self._busy["learn_s"] += learn_s
         self._busy["wall_s"] += wall
-        for key, value in (("runner_s", runner_s), ("span_s", span)):  # older checkpoints lack them
-            self._busy[key] = self._busy.get(key, 0.0) + value
+        self._busy["runner_s"] += runner_s
+        self._busy["span_s"] += span
         self.metrics.log_dict(
             {
                 "wmrmoe/env_steps": self._env_steps,
@@ -376,7 +376,7 @@ class WMRMoE(Algorithm):
         if ours:
             self._updates_done = int(ours["updates_done"])
             self._env_steps = int(ours["env_steps"])
-            self._busy = dict(ours["busy"])
+            self._busy = {"runner_s": 0.0, "span_s": 0.0, **ours["busy"]}  # older checkpoints lack them
             self._recent_disc_cost = list(ours["recent_disc_cost"])
             if ours.get("replay") is not None:
                 self.replay.load_state_dict(ours["replay"])
