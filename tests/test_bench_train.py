@@ -26,3 +26,14 @@ def test_interleaved_alternates_one_and_two_runners_on_the_same_pair(ray_local):
 def test_interleaved_refuses_zero_rounds():
     with pytest.raises(ValueError, match="rounds"):
         train_bench.interleaved("debug", seconds=1.0, rounds=0)
+
+
+def test_learner_figure_runs_on_the_asked_threads_and_restores_the_count(ray_local):
+    import torch
+
+    before = torch.get_num_threads()
+    target = 2 if before != 2 else 3
+    figure = train_bench.learner("debug", seconds=1.0, threads=target)
+    assert figure["threads"] == target and figure["updates"] > 0
+    assert figure["updates_per_s"] == pytest.approx(figure["updates"] / figure["wall_s"])
+    assert torch.get_num_threads() == before

@@ -142,6 +142,10 @@ def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
         (["--preset", "cpuu"], "preset"),
         (["--envs-per-runner", "0"], "--envs-per-runner"),
         (["--rounds", "0"], "--rounds"),
+        (["--learner-threads", "0"], "--learner-threads"),
+        (["--learner-threads", "1,1"], "--learner-threads"),
+        (["--learner-threads", "two"], "--learner-threads"),
+        (["--mode", "learner", "--envs-per-runner", "4"], "--envs-per-runner"),
     )
     for argv, match in bad:
         with pytest.raises(SystemExit) as exc:

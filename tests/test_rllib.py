@@ -296,6 +296,44 @@ def test_train_command_pipelines_by_default():
     assert on.overlap_sampling is True and off.overlap_sampling is False
 
 
+def test_train_command_runs_the_learner_on_one_torch_thread_by_default(tmp_path, capsys):
+    from wmrmoe_ray.cli import build_parser, main
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.training import build_config
+
+    base = ["train", "--preset", "debug", "--stop-env-steps", "10", "--out", str(tmp_path / "run")]
+    parser = build_parser()
+    method, env_cfg = MethodConfig.from_preset("debug"), CMDPConfig()
+
+    def threads(*extra):
+        return build_config(method, env_cfg, parser.parse_args([*base, *extra])).learner_threads
+
+    assert threads() == 1
+    assert threads("--learner-threads", "3") == 3
+    assert threads("--learner-threads", "0") is None  # torch's default
+    assert main([*base, "--learner-threads", "-1"]) == 2  # refused before Ray starts, nothing written
+    assert "--learner-threads -1" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_learner_threads_are_validated_and_set_in_the_learners_process(ray_local):
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
+    for bad in (0, -2, 1.5, True):
+        cfg = WMRMoEConfig().training(preset="debug", learner_threads=bad)
+        with pytest.raises(ValueError, match="learner_threads"):
+            cfg.validate()
+    before = torch.get_num_threads()
+    target = 3 if before != 3 else 2
+    algo = build(runners=0, learner_threads=target)  # local learner: this process
+    try:
+        assert torch.get_num_threads() == target
+    finally:
+        algo.stop()
+        torch.set_num_threads(before)
+
+
 def test_envs_of_one_runner_plan_in_one_batched_call(ray_local):
     """``--num-envs-per-runner E``: one Agent.step plans for all E envs; every env's episodes
     carry their own plan traces and reach the learner."""

@@ -76,6 +76,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     p.add_argument("--learner-device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument(
+        "--learner-threads",
+        type=int,
+        default=1,
+        help="the learner's torch threads (default 1: the cpu preset's networks gain nothing from a "
+        "second thread, and it takes the core the planning runners need; 0: torch's default)",
+    )
     p.add_argument("--gpus-per-env-runner", type=float, default=0.0, help="fractional GPUs per runner")
     p.add_argument(
         "--rollout-resource",
@@ -128,6 +135,10 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--rollout-fragment-length {args.rollout_fragment_length}: give at least 1.")
     if args.checkpoint_every < 1:
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: give at least 1.")
+    if args.learner_threads < 0:
+        raise UsageError(
+            f"--learner-threads {args.learner_threads}: give 1 or more, or 0 for torch's default."
+        )
     if not 0.0 <= args.gpus_per_env_runner <= 1.0:
         raise UsageError(f"--gpus-per-env-runner {args.gpus_per_env_runner}: give a fraction in [0, 1].")
     overrides = deep_merge(
@@ -204,6 +215,7 @@ def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
             method=_diff(method.to_dict(), args.preset),
             overlap_sampling=args.overlap_sampling,
             save_replay=args.save_replay,
+            learner_threads=args.learner_threads or None,
         )
         .learners(num_learners=0, num_gpus_per_learner=1 if args.learner_device == "cuda" else 0)
         .debugging(seed=method.training.seed, log_level="ERROR")
@@ -290,6 +302,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                     "overlap_sampling": args.overlap_sampling,
                 },
                 "learner_device": args.learner_device,
+                "learner_threads": args.learner_threads,
                 "argv": sys.argv,
                 "versions": versions(),
             },

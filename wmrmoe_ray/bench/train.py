@@ -15,7 +15,9 @@
 - with ``--envs-per-runner E`` (E > 1), also env steps/s of one runner stepping E envs, whose
   module plans for all of them in one batched call, against one runner with one env (rounds mode);
 - the planner's share of sampling time (time inside ``Agent.step`` / wall time of ``sample()``);
-- learner updates/s on replayed ``B x T`` batches (local learner, this process);
+- learner updates/s on replayed ``B x T`` batches (local learner, this process), on one torch
+  thread by default (``wmrmoe train``'s default); ``--learner-threads 1,2`` measures each count in
+  alternation (two rounds), ``--mode learner`` this figure and replay memory only;
 - peak resident memory of one env runner process and of the learner process;
 - replay memory per stored env step, measured on a 100 000-step buffer, and the 1 000 000-step
   figure it implies.
@@ -199,7 +201,8 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
         algo.stop()
 
 
-def learner(preset: str, seconds: float) -> dict[str, float]:
+def learner(preset: str, seconds: float, threads: int = 1) -> dict[str, float]:
+    import torch
     from ray.rllib.policy.sample_batch import SampleBatch
 
     from wmrmoe_ray.core.config import MethodConfig
@@ -209,7 +212,8 @@ def learner(preset: str, seconds: float) -> dict[str, float]:
 
     cfg = MethodConfig.from_preset(preset)
     wm = cfg.world_model
-    algo = _config(preset, 0, {}).build_algo()
+    before = torch.get_num_threads()
+    algo = _config(preset, 0, {}).training(learner_threads=threads).build_algo()
     try:
         replay = SequenceReplay(20_000, wm.obs_dim, wm.action_dim, replay_columns())
         env = HighwayCMDPEnv()
@@ -244,12 +248,14 @@ def learner(preset: str, seconds: float) -> dict[str, float]:
         return {
             "updates": n,
             "wall_s": wall,
+            "threads": threads,
             "updates_per_s": n / wall,
             "replayed_steps_per_update": wm.batch_size * wm.seq_len,
             "learner_peak_rss_mb": _peak_rss_mb(),
         }
     finally:
         algo.stop()
+        torch.set_num_threads(before)
 
 
 def replay_memory(steps: int = 100_000) -> dict[str, float]:
@@ -291,10 +297,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="measurement time per figure")
     p.add_argument(
         "--mode",
-        choices=("rounds", "pipelined", "interleaved", "both", "all"),
+        choices=("rounds", "pipelined", "interleaved", "both", "all", "learner"),
         default="both",
         help="sampling mode(s) to measure: both = rounds and pipelined (default), all = these and "
-        "interleaved (see the module docstring)",
+        "interleaved (see the module docstring); learner: no sampling, the learner and replay only",
+    )
+    p.add_argument(
+        "--learner-threads",
+        default="1",
+        help="torch threads of the learner figure, e.g. 1,2 to compare (two alternating rounds; "
+        "default 1, wmrmoe train's default)",
     )
     p.add_argument(
         "--rounds",
@@ -316,9 +328,18 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--rounds {args.rounds}: give 1 to 100 rounds")
     if not 1 <= args.envs_per_runner <= 64:
         p.error(f"--envs-per-runner {args.envs_per_runner}: give 1 (off) to 64 envs per runner")
+    try:
+        threads = [int(t) for t in args.learner_threads.split(",")]
+    except ValueError:
+        threads = []
+    if not threads or any(not 1 <= t <= 64 for t in threads) or len(set(threads)) < len(threads):
+        p.error(f"--learner-threads {args.learner_threads!r}: give distinct counts 1-64, e.g. 1 or 1,2")
+    if args.mode == "learner" and args.envs_per_runner > 1:
+        p.error("--envs-per-runner measures sampling; --mode learner measures none")
     modes = {
         "both": ("rounds", "pipelined"),
         "all": ("rounds", "pipelined", "interleaved"),
+        "learner": (),
     }.get(args.mode, (args.mode,))
     from wmrmoe_ray.core.config import MethodConfig
     from wmrmoe_ray.core.strict_config import ConfigError
@@ -358,16 +379,28 @@ def main(argv: list[str] | None = None) -> int:
                 "sampling_e_envs": many,
                 "speedup_e_over_1": many["steps_per_s"] / single["steps_per_s"],
             }
-        learn = learner(args.preset, args.seconds)
+        by_threads: dict[int, list[float]] = {t: [] for t in threads}
+        learn: dict[str, Any] = {}
+        for _ in range(2 if len(threads) > 1 else 1):  # alternating: the machine's drift hits all
+            for t in threads:
+                figure = learner(args.preset, args.seconds, threads=t)
+                by_threads[t].append(figure["updates_per_s"])
+                if t == threads[0] and not learn:
+                    learn = figure
     finally:
         ray.shutdown()
+    if len(threads) > 1:
+        learn["updates_per_s_by_threads"] = {str(t): v for t, v in by_threads.items()}
     out = {"preset": args.preset, "sampling": sampled, "learner": learn, "replay": replay}
     if vector is not None:
         out["envs_per_runner"] = vector
     runner_rss = max(
-        m[k]["runner_peak_rss_mb"]
-        for m in sampled.values()
-        for k in ("sampling_1_runner", "sampling_2_runners")
+        (
+            m[k]["runner_peak_rss_mb"]
+            for m in sampled.values()
+            for k in ("sampling_1_runner", "sampling_2_runners")
+        ),
+        default=float("nan"),
     )
     if args.json:
         print(json.dumps(out, indent=2))
@@ -392,10 +425,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"{many['planner_share']:.2f}; runner peak RSS {many['runner_peak_rss_mb']:.0f} MB"
             )
         print(
-            f"learner: {learn['updates_per_s']:.2f} updates/s of {learn['replayed_steps_per_update']} "
-            f"replayed steps; peak RSS learner {learn['learner_peak_rss_mb']:.0f} MB, runner "
-            f"{runner_rss:.0f} MB"
+            f"learner ({learn['threads']} thread(s)): {learn['updates_per_s']:.2f} updates/s of "
+            f"{learn['replayed_steps_per_update']} replayed steps; peak RSS learner "
+            f"{learn['learner_peak_rss_mb']:.0f} MB, runner {runner_rss:.0f} MB"
         )
+        if len(threads) > 1:
+            for t, rates in by_threads.items():
+                print(f"  learner on {t} thread(s): {', '.join(f'{r:.2f}' for r in rates)} updates/s")
         r = out["replay"]
         print(
             f"replay: {r['bytes_per_step']:.0f} B/step (RSS {r['rss_bytes_per_step']:.0f} B/step at "

@@ -105,6 +105,11 @@ class WMRMoEConfig(AlgorithmConfig):
         self.method: dict[str, Any] = MethodConfig.from_preset("cpu").to_dict()
         self.overlap_sampling = False
         self.save_replay = False
+        # torch intra-op threads of the learner (its process: the driver with num_learners=0).
+        # The cpu preset's small networks gain nothing from a second thread (bench.train
+        # --learner-threads: 4.4 / 4.1 updates/s on 1 thread, 4.3 / 3.2 on 2), and a second
+        # thread takes the core the planning runners need. None: torch's default.
+        self.learner_threads: int | None = 1
         self.env = ENV_ID
         self.rollout_fragment_length = 50
         self.num_env_runners = 1
@@ -131,9 +136,11 @@ class WMRMoEConfig(AlgorithmConfig):
         method: dict[str, Any] | Any = NotProvided,
         overlap_sampling: bool | Any = NotProvided,
         save_replay: bool | Any = NotProvided,
+        learner_threads: int | Any | None = NotProvided,
         **kwargs: Any,
     ) -> WMRMoEConfig:
-        """``preset``: debug | cpu | paper; ``method``: nested overrides of :class:`MethodConfig`."""
+        """``preset``: debug | cpu | paper; ``method``: nested overrides of :class:`MethodConfig`;
+        ``learner_threads``: the learner's torch threads (None: torch's default)."""
         super().training(**kwargs)
         if preset is not NotProvided:
             self.preset = preset
@@ -146,6 +153,8 @@ class WMRMoEConfig(AlgorithmConfig):
             self.overlap_sampling = bool(overlap_sampling)
         if save_replay is not NotProvided:
             self.save_replay = bool(save_replay)
+        if learner_threads is not NotProvided:
+            self.learner_threads = learner_threads
         return self
 
     @property
@@ -162,6 +171,12 @@ class WMRMoEConfig(AlgorithmConfig):
             self._value_error("WM-RMoE is single-agent.")
         if self.num_learners > 1:
             self._value_error("WM-RMoE trains on one learner (num_learners 0 or 1).")
+        threads = self.learner_threads
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            self._value_error(
+                f"learner_threads={threads!r}: give a whole number of torch threads >= 1, or None for "
+                "torch's default."
+            )
 
     def get_default_rl_module_spec(self) -> RLModuleSpec:
         return RLModuleSpec(module_class=WMRMoERLModule, model_config={"method": self.method})

@@ -23,6 +23,9 @@ OPTIMIZERS = ("world_model", "actor", "critic", "router")
 
 class WMRMoETorchLearner(TorchLearner):
     def build(self) -> None:
+        threads = getattr(self.config, "learner_threads", None)
+        if threads is not None:  # process-wide: with num_learners=0 the learner is the driver
+            torch.set_num_threads(threads)
         super().build()
         self._lagrange: dict[str, Lagrange] = {}
         self._cost_estimate: dict[str, float] = {}
