@@ -424,10 +424,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{vector['speedup_e_over_1']:.2f}; planner share {one['planner_share']:.2f} / "
                 f"{many['planner_share']:.2f}; runner peak RSS {many['runner_peak_rss_mb']:.0f} MB"
             )
+        runner = f", runner {runner_rss:.0f} MB" if sampled else ""
         print(
             f"learner ({learn['threads']} thread(s)): {learn['updates_per_s']:.2f} updates/s of "
             f"{learn['replayed_steps_per_update']} replayed steps; peak RSS learner "
-            f"{learn['learner_peak_rss_mb']:.0f} MB, runner {runner_rss:.0f} MB"
+            f"{learn['learner_peak_rss_mb']:.0f} MB{runner}"
         )
         if len(threads) > 1:
             for t, rates in by_threads.items():

@@ -107,8 +107,8 @@ class WMRMoEConfig(AlgorithmConfig):
         self.save_replay = False
         # torch intra-op threads of the learner (its process: the driver with num_learners=0).
         # The cpu preset's small networks gain nothing from a second thread (bench.train
-        # --learner-threads: 4.4 / 4.1 updates/s on 1 thread, 4.3 / 3.2 on 2), and a second
-        # thread takes the core the planning runners need. None: torch's default.
+        # --mode learner --learner-threads 1,2: 4.64 / 4.24 updates/s on 1 thread, 4.24 / 4.20
+        # on 2), and a second thread takes the core the planning runners need. None: torch default.
         self.learner_threads: int | None = 1
         self.env = ENV_ID
         self.rollout_fragment_length = 50
