@@ -9,18 +9,27 @@ FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one decision, which cou
 products (linear layers, GRU gates, einsum/bmm); elementwise work (LayerNorm, softmax, the rule
 expert, EM's distance terms) is not counted, so ``achieved_gflops`` is a lower bound on the work
 done. ``matmul_peak_gflops`` is a plain square fp32 ``torch.matmul`` timed in the same process on
-the same threads or device, the reference for ``fraction_of_peak``.
+the same threads or device, the reference for ``fraction_of_peak``. FLOPs are those executed: the
+packed kernels (``planner.kernel``, docs/PLANNER.md "Kernels") gather the one-hot latent's
+products instead of multiplying them, so they count fewer than the reference kernel.
+
+Alternating with the decisions (so that a change in the machine's speed hits both alike) it times
+the **floor**, the same kernel's ``I`` passes of ``H`` imagination steps over ``B x N`` rows with
+nothing else, and prints ``planner_over_floor``; ``--reference`` also times the reference
+kernel's decisions the same way and prints ``speedup_vs_reference``.
 
 Example::
 
     wmrmoe bench planner --preset cpu --json
     wmrmoe bench planner --preset cpu --batch 8 --json
+    wmrmoe bench planner --preset cpu --kernel compiled --reference --json
     wmrmoe bench planner --preset paper --repeats 5 --json
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -32,10 +41,12 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from wmrmoe_ray.cli import UsageError, parse_assignments
+from wmrmoe_ray.cli import UsageError, deep_merge, parse_assignments
 from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
+from wmrmoe_ray.core.imagination import packed
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
-from wmrmoe_ray.core.planner import PlanResult, plan
+from wmrmoe_ray.core.planner import PlannerConfig, PlanResult, plan
+from wmrmoe_ray.core.protocols import expand_state
 from wmrmoe_ray.core.strict_config import ConfigError
 
 
@@ -73,14 +84,11 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def run(
-    cfg: MethodConfig, batch: int, device: torch.device, repeats: int, warmup: int, seed: int = 0
-) -> dict[str, Any]:
-    """Time ``repeats`` decisions; returns the benchmark record (without the matmul peak)."""
+def _setup(cfg: MethodConfig, batch: int, device: torch.device, seed: int) -> tuple[Any, ...]:
     torch.manual_seed(seed)
     parts = build_parts(cfg, device)
-    wm, expert, router, rule = parts.world_model, parts.expert, parts.router, parts.rule
-    for m in (wm, expert, router):
+    wm = parts.world_model
+    for m in (wm, parts.expert, parts.router):
         m.eval()
     obs = scene(batch).to(device)
     gen = torch.Generator(device=device).manual_seed(seed)
@@ -92,39 +100,113 @@ def run(
             torch.ones(batch, dtype=torch.bool, device=device),
             generator=gen,
         )
-    kwargs = dict(generator=gen, actor=expert.actor, rule=rule, router=router, lagrange_lambda=0.1)
+    return parts, obs, state, gen
 
-    def decide(memory: Any) -> PlanResult:
-        return plan(wm, state, obs, cfg.planner, memory=memory, **kwargs)  # type: ignore[arg-type]
+
+@torch.no_grad()
+def imagine_floor(wm: Any, state: dict[str, torch.Tensor], pc: PlannerConfig, gen: torch.Generator) -> None:
+    """The floor: ``I`` passes of ``H`` imagination steps (transition and heads) over ``B x N`` rows.
+
+    The same kernel as the planner's (``pc.kernel``), under actions drawn beforehand; no experts,
+    no EM, no selection, no accumulation of returns.
+    """
+    B = state["deter"].shape[0]
+    R = B * pc.candidates
+    actions = torch.rand(pc.horizon, R, pc.action_dim, generator=gen, device=gen.device) * 2.0 - 1.0
+    actions = actions.to(state["deter"].device)
+    kernel = None if pc.kernel == "reference" else packed(wm, compiled=pc.kernel == "compiled")
+    for _ in range(pc.iterations):
+        if kernel is not None:
+            deter, _, z_in = kernel.start(state, pc.candidates)
+            for k in range(pc.horizon):
+                out = kernel.step(deter, z_in, actions[k], gen, pc.imagine_sample)
+                deter, z_in = out.deter, out.z_in
+        else:
+            s = expand_state(state, pc.candidates)
+            for k in range(pc.horizon):
+                s = wm.img_step(s, actions[k], generator=gen, sample=pc.imagine_sample)
+                wm.predict(wm.features(s))
+
+
+def run(
+    cfg: MethodConfig,
+    batch: int,
+    device: torch.device,
+    repeats: int,
+    warmup: int,
+    seed: int = 0,
+    reference: bool = False,
+) -> dict[str, Any]:
+    """Time ``repeats`` decisions and, alternating with them, the floor (and the reference kernel's
+    decisions with ``reference``); returns the benchmark record (without the matmul peak)."""
+    parts, obs, state, gen = _setup(cfg, batch, device, seed)
+    kwargs = dict(
+        generator=gen, actor=parts.expert.actor, rule=parts.rule, router=parts.router, lagrange_lambda=0.1
+    )
+    ref_cfg = dataclasses.replace(cfg.planner, kernel="reference")
+
+    def decide(memory: Any, pc: PlannerConfig = cfg.planner) -> PlanResult:
+        return plan(parts.world_model, state, obs, pc, memory=memory, **kwargs)  # type: ignore[arg-type]
+
+    def timed(fn: Any) -> float:
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        return time.perf_counter() - t0
 
     result = decide(None)
+    ref_result = result
     for _ in range(warmup):
         result = decide(result.memory)
+        imagine_floor(parts.world_model, state, cfg.planner, gen)
+        if reference:
+            ref_result = decide(ref_result.memory, ref_cfg)
     with FlopCounterMode(display=False) as counter:
         decide(result.memory)
     flops = counter.get_total_flops()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        result = decide(result.memory)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
+    with FlopCounterMode(display=False) as counter:
+        imagine_floor(parts.world_model, state, cfg.planner, gen)
+    floor_flops = counter.get_total_flops()
+    times, floor_times, ref_times = [], [], []
+    box: list[PlanResult] = [result, ref_result]
+    for _ in range(repeats):  # alternating, so that a change in the machine's speed hits all alike
+        times.append(timed(lambda: box.__setitem__(0, decide(box[0].memory))))
+        floor_times.append(timed(lambda: imagine_floor(parts.world_model, state, cfg.planner, gen)))
+        if reference:
+            ref_times.append(timed(lambda: box.__setitem__(1, decide(box[1].memory, ref_cfg))))
     median = statistics.median(times)
+    floor = statistics.median(floor_times)
     p95 = float(np.percentile(times, 95))
-    return {
+    record = {
         "median_ms": round(median * 1e3, 3),
         "p95_ms": round(p95 * 1e3, 3),
+        "per_decision_ms": round(median * 1e3 / batch, 3),
+        "floor_ms": round(floor * 1e3, 3),
+        "planner_over_floor": round(median / floor, 3),
         "batch": batch,
+        "kernel": cfg.planner.kernel,
         "gflop_per_decision": round(flops / 1e9, 4),
         "achieved_gflops": round(flops / 1e9 / median, 3),
+        "floor_gflop": round(floor_flops / 1e9, 4),
+        "floor_gflops": round(floor_flops / 1e9 / floor, 3),
         "repeats": repeats,
         "candidates": cfg.planner.candidates,
         "horizon": cfg.planner.horizon,
         "iterations": cfg.planner.iterations,
         "components": cfg.planner.components,
-        "feat_dim": wm.feat_dim,
+        "elites": cfg.planner.elites,
+        "infeasible_action": cfg.planner.infeasible_action,
+        "execute": cfg.planner.execute,
+        "feat_dim": parts.world_model.feat_dim,
     }
+    if reference:
+        ref_median = statistics.median(ref_times)
+        record |= {
+            "reference_median_ms": round(ref_median * 1e3, 3),
+            "speedup_vs_reference": round(ref_median / median, 3),
+        }
+    return record
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -135,6 +217,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="device (default: cpu)")
     p.add_argument("--repeats", type=int, default=None, help="timed decisions (default: 50; paper: 5)")
     p.add_argument("--warmup", type=int, default=3, help="untimed decisions first (default: 3)")
+    p.add_argument(
+        "--kernel",
+        choices=["fused", "compiled", "reference"],
+        default=None,
+        help="imagination kernel (planner.kernel; default: the preset's)",
+    )
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="also time the reference kernel's decisions, alternating, and print the speedup",
+    )
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="config override")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
@@ -148,9 +241,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.batch < 1 or args.threads < 1:
             raise ConfigError("--batch and --threads must be >= 1.")
-        cfg = MethodConfig.from_preset(
-            args.preset, parse_assignments(args.overrides, "--set", "planner.candidates=128")
-        )
+        overrides = parse_assignments(args.overrides, "--set", "planner.candidates=128")
+        if args.kernel is not None:
+            overrides = deep_merge(overrides, {"planner": {"kernel": args.kernel}})
+        cfg = MethodConfig.from_preset(args.preset, overrides)
     except (ConfigError, UsageError) as exc:
         print(f"wmrmoe bench planner: error: {exc}", file=sys.stderr)
         return 2
@@ -160,12 +254,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     repeats = args.repeats if args.repeats is not None else (5 if args.preset == "paper" else 50)
-    record = run(cfg, args.batch, device, max(1, repeats), max(0, args.warmup))
+    record = run(cfg, args.batch, device, max(1, repeats), max(0, args.warmup), reference=args.reference)
     peak = matmul_peak_gflops(device, n=4096 if device.type == "cuda" else 1024)
     record |= {
         "threads": args.threads,
         "matmul_peak_gflops": round(peak, 2),
         "fraction_of_peak": round(record["achieved_gflops"] / peak, 5),
+        "floor_fraction_of_peak": round(record["floor_gflops"] / peak, 5),
         "preset": args.preset,
         "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
         "torch": torch.__version__,

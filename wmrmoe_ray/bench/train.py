@@ -201,7 +201,7 @@ def interleaved(preset: str, seconds: float, rounds: int = 3) -> dict[str, Any]:
         algo.stop()
 
 
-def learner(preset: str, seconds: float, threads: int = 1) -> dict[str, float]:
+def learner(preset: str, seconds: float, threads: int = 1, device: str = "cpu") -> dict[str, Any]:
     import torch
     from ray.rllib.policy.sample_batch import SampleBatch
 
@@ -213,7 +213,10 @@ def learner(preset: str, seconds: float, threads: int = 1) -> dict[str, float]:
     cfg = MethodConfig.from_preset(preset)
     wm = cfg.world_model
     before = torch.get_num_threads()
-    algo = _config(preset, 0, {}).training(learner_threads=threads).build_algo()
+    config = _config(preset, 0, {}).training(learner_threads=threads)
+    if device == "cuda":  # the local learner (num_learners=0) on the driver's GPU
+        config = config.learners(num_gpus_per_learner=1)
+    algo = config.build_algo()
     try:
         replay = SequenceReplay(20_000, wm.obs_dim, wm.action_dim, replay_columns())
         env = HighwayCMDPEnv()
@@ -249,6 +252,7 @@ def learner(preset: str, seconds: float, threads: int = 1) -> dict[str, float]:
             "updates": n,
             "wall_s": wall,
             "threads": threads,
+            "device": device,
             "updates_per_s": n / wall,
             "replayed_steps_per_update": wm.batch_size * wm.seq_len,
             "learner_peak_rss_mb": _peak_rss_mb(),
@@ -320,6 +324,12 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         help="also measure one runner with this many envs against one with a single env (default 1: off)",
     )
+    p.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default="cpu",
+        help="device of the learner figure (default cpu; cuda puts the local learner on one GPU)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -334,6 +344,11 @@ def main(argv: list[str] | None = None) -> int:
         threads = []
     if not threads or any(not 1 <= t <= 64 for t in threads) or len(set(threads)) < len(threads):
         p.error(f"--learner-threads {args.learner_threads!r}: give distinct counts 1-64, e.g. 1 or 1,2")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            p.error("--device cuda but no CUDA device is visible; use --device cpu")
     if args.mode == "learner" and args.envs_per_runner > 1:
         p.error("--envs-per-runner measures sampling; --mode learner measures none")
     modes = {
@@ -383,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         learn: dict[str, Any] = {}
         for _ in range(2 if len(threads) > 1 else 1):  # alternating: the machine's drift hits all
             for t in threads:
-                figure = learner(args.preset, args.seconds, threads=t)
+                figure = learner(args.preset, args.seconds, threads=t, device=args.device)
                 by_threads[t].append(figure["updates_per_s"])
                 if t == threads[0] and not learn:
                     learn = figure

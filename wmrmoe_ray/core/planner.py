@@ -77,6 +77,7 @@ from wmrmoe_ray.core.experts import (
     rl_actions,
 )
 from wmrmoe_ray.core.gmm import GMM, entropy_kl, fit_em, init_kmeanspp, standard_normal
+from wmrmoe_ray.core.imagination import PackedRSSM, packed
 from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT, EGO_FEATURES, efficiency_reward
 from wmrmoe_ray.core.protocols import LatentActor, LatentDynamics, State, expand_state
 from wmrmoe_ray.core.router import (
@@ -171,6 +172,11 @@ class PlannerConfig:
     # smooth sequences, so the comfort term can be priced over the whole horizon (docs/PLANNER.md
     # "Correlated noise")
     noise_correlation: float = 0.0
+    # how the imagination steps are computed (the same plans either way, to float32 rounding;
+    # docs/PLANNER.md "Kernels"): "fused" packs the RSSM's step (core/imagination.py), "compiled"
+    # also runs it through torch.compile, "reference" steps through the LatentDynamics protocol
+    # (also the path of any dynamics that is not an RSSMWorldModel)
+    kernel: Literal["fused", "compiled", "reference"] = "fused"
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -229,6 +235,10 @@ class PlannerConfig:
             raise ConfigError(
                 f"planner.comfort_action_weights={self.comfort_action_weights!r}: give two weights "
                 ">= 0 (w_a, w_s), e.g. [0.2, 1.0] (the env's reward.w_a, reward.w_s)."
+            )
+        if self.kernel not in ("fused", "compiled", "reference"):
+            raise ConfigError(
+                f"planner.kernel={self.kernel!r}; choose 'fused' (default), 'compiled' or 'reference'."
             )
         if self.infeasible_action not in ("lowest_cost", "rule"):
             raise ConfigError(
@@ -358,16 +368,20 @@ def _rollout(
     critic: Critic | None,
     lagrange_lambda: float,
     prev_action: torch.Tensor | None = None,
+    kernel: PackedRSSM | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stage II: roll (B, N, H, A) candidates out; closed-loop slots act from their expert.
 
     Returns the actions actually taken (B, N, H, A), R (B, N) and C (B, N). ``prev_action`` (B, A)
-    is ``a_{-1}`` of the comfort term (zeros when None).
+    is ``a_{-1}`` of the comfort term (zeros when None). ``kernel`` is the packed RSSM step
+    (:mod:`wmrmoe_ray.core.imagination`) or None (the protocol's ``img_step``, ``predict``).
     """
     B, N, H, A = open_actions.shape
-    s = expand_state(state, N)
-    seq = open_actions.reshape(B * N, H, A)
-    feat = dynamics.features(s)
+    R = B * N
+    seq = open_actions.reshape(R, H, A)
+    if kernel is None:
+        s = expand_state(state, N)
+        feat = dynamics.features(s)
     rl_idx = rule_idx = None
     rule_mean = torch.empty(0)
     if expert is not None:
@@ -382,18 +396,57 @@ def _rollout(
                 rule_mean = rule.first_mean(obs).index_select(0, rule_idx // N)
             else:
                 rule_idx = None
-    alive = torch.ones(B * N, device=feat.device, dtype=feat.dtype)
+    if kernel is not None:
+        taken, ret, cost, alive, last = _packed_steps(
+            kernel, state, seq, cfg, generator, rl_idx, rule_idx, rule_mean,
+            actor, rule, rule_noise, prev_action, N,
+        )  # fmt: skip
+        if cfg.speed_value_steps > 0 or (cfg.terminal_value and critic is not None):
+            feat = kernel.features(*last)
+    else:
+        taken, ret, cost, alive, feat = _reference_steps(
+            dynamics, s, feat, seq, cfg, generator, rl_idx, rule_idx, rule_mean,
+            actor, rule, rule_noise, prev_action, N,
+        )  # fmt: skip
+    if cfg.speed_value_steps > 0:
+        gate = alive
+        if cfg.speed_value_cost > 0.0:  # no speed value for a plan predicted to cost speed_value_cost
+            gate = gate * (1.0 - cost / cfg.speed_value_cost).clamp(min=0.0)
+        ret = ret + (cfg.gamma**H) * gate * _speed_value(cfg, dynamics.decode(feat))
+    if cfg.terminal_value and critic is not None:
+        v_r, v_c = critic(feat)
+        ret = ret + (cfg.gamma**H) * alive * (v_r - lagrange_lambda * v_c)
+    return taken.reshape(B, N, H, A), ret.reshape(B, N), cost.reshape(B, N)
+
+
+def _reference_steps(
+    dynamics: LatentDynamics,
+    s: State,
+    feat: torch.Tensor,
+    seq: torch.Tensor,
+    cfg: PlannerConfig,
+    generator: torch.Generator,
+    rl_idx: torch.Tensor | None,
+    rule_idx: torch.Tensor | None,
+    rule_mean: torch.Tensor,
+    actor: LatentActor | None,
+    rule: RuleProposals | None,
+    rule_noise: torch.Tensor | None,
+    prev_action: torch.Tensor | None,
+    N: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """H steps through the ``LatentDynamics`` protocol: ``(taken, R, C, alive_H, feat_H)``."""
+    R, H, A = seq.shape
+    dev, dt = seq.device, seq.dtype
+    alive = torch.ones(R, device=dev, dtype=dt)
     ret = torch.zeros_like(alive)
     cost = torch.zeros_like(alive)
-    taken = []
+    taken = torch.empty(R, H, A, device=dev, dtype=dt)
     comfort = cfg.comfort_weight > 0.0
     if comfort:
-        w_comf = torch.tensor(cfg.comfort_action_weights, device=feat.device, dtype=feat.dtype)
-        last = (
-            torch.zeros(B * N, A, device=feat.device, dtype=feat.dtype)
-            if prev_action is None
-            else prev_action.to(feat.device, feat.dtype).repeat_interleave(N, 0)
-        )
+        w_comf = torch.tensor(cfg.comfort_action_weights, device=dev, dtype=dt)
+        last = torch.zeros(R, A, device=dev, dtype=dt) if prev_action is None else prev_action.to(dev, dt)
+        last = last.repeat_interleave(N, 0) if prev_action is not None else last
     for k in range(H):
         a = seq[:, k]
         if rl_idx is not None:
@@ -405,7 +458,7 @@ def _rollout(
                 rule_mean = rule.imagined_mean(dynamics, feat.index_select(0, rule_idx), rule_mean)
             a_rule = (rule_mean + rule.std * rule_noise[rule_idx, k]).clamp(-1.0, 1.0)
             a = a.index_copy(0, rule_idx, a_rule)
-        taken.append(a)
+        taken[:, k] = a
         if comfort and (cfg.comfort_steps == 0 or k < cfg.comfort_steps):
             ret = ret - cfg.comfort_weight * (cfg.gamma**k) * alive * ((a - last).abs() @ w_comf)
             last = a
@@ -415,15 +468,72 @@ def _rollout(
         ret = ret + (cfg.gamma**k) * alive * pred.reward
         cost = cost + (cfg.gamma_c**k) * alive * pred.cost
         alive = alive * pred.cont
-    if cfg.speed_value_steps > 0:
-        gate = alive
-        if cfg.speed_value_cost > 0.0:  # no speed value for a plan predicted to cost speed_value_cost
-            gate = gate * (1.0 - cost / cfg.speed_value_cost).clamp(min=0.0)
-        ret = ret + (cfg.gamma**H) * gate * _speed_value(cfg, dynamics.decode(feat))
-    if cfg.terminal_value and critic is not None:
-        v_r, v_c = critic(feat)
-        ret = ret + (cfg.gamma**H) * alive * (v_r - lagrange_lambda * v_c)
-    return torch.stack(taken, 1).reshape(B, N, H, A), ret.reshape(B, N), cost.reshape(B, N)
+    return taken, ret, cost, alive, feat
+
+
+def _packed_steps(
+    kernel: PackedRSSM,
+    state: State,
+    seq: torch.Tensor,
+    cfg: PlannerConfig,
+    generator: torch.Generator,
+    rl_idx: torch.Tensor | None,
+    rule_idx: torch.Tensor | None,
+    rule_mean: torch.Tensor,
+    actor: LatentActor | None,
+    rule: RuleProposals | None,
+    rule_noise: torch.Tensor | None,
+    prev_action: torch.Tensor | None,
+    N: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """H packed steps from ``state`` (B, ...) with N rows per entry; the returns are summed once at
+    the end: ``(taken, R, C, alive_H, (deter_H, index_H))``.
+
+    The same sums as :func:`_reference_steps` (``alive_k = prod_{j<k} cont_j``), in another order.
+    """
+    R, H, A = seq.shape
+    deter, index, z_in = kernel.start(state, N)
+
+    def feat_of(rows: torch.Tensor) -> torch.Tensor:
+        return kernel.features(deter.index_select(0, rows), index.index_select(0, rows))
+
+    dev, dt = seq.device, seq.dtype
+    closed_loop = rl_idx is not None or rule_idx is not None
+    taken = torch.empty(R, H, A, device=dev, dtype=dt) if closed_loop else seq
+    rewards, costs, conts = [], [], []
+    for k in range(H):
+        a = seq[:, k]
+        if rl_idx is not None:
+            assert actor is not None
+            a = a.index_copy(0, rl_idx, kernel.actor_actions(actor, feat_of(rl_idx), generator))
+        if rule_idx is not None:
+            assert rule is not None and rule_noise is not None
+            if k > 0 and rule.imagined == "decoded":
+                rule_mean = kernel.rule_on_decoded(rule.rule, feat_of(rule_idx))
+            a_rule = (rule_mean + rule.std * rule_noise[rule_idx, k]).clamp(-1.0, 1.0)
+            a = a.index_copy(0, rule_idx, a_rule)
+        if closed_loop:
+            taken[:, k] = a
+        out = kernel.step(deter, z_in, a, generator, cfg.imagine_sample)
+        deter, index, z_in = out.deter, out.classes, out.z_in
+        rewards.append(out.reward)
+        costs.append(out.cost)
+        conts.append(out.cont)
+    cont = torch.stack(conts, 1)  # (R, H)
+    alive = torch.cumprod(torch.cat([torch.ones_like(cont[:, :1]), cont[:, :-1]], 1), 1)  # before step k
+    disc = torch.tensor([cfg.gamma**k for k in range(H)], device=dev, dtype=dt)
+    disc_c = torch.tensor([cfg.gamma_c**k for k in range(H)], device=dev, dtype=dt)
+    ret = (torch.stack(rewards, 1) * alive) @ disc
+    cost = (torch.stack(costs, 1) * alive) @ disc_c
+    if cfg.comfort_weight > 0.0:
+        w_comf = torch.tensor(cfg.comfort_action_weights, device=dev, dtype=dt)
+        first = torch.zeros(R, 1, A, device=dev, dtype=dt)
+        if prev_action is not None:
+            first = prev_action.to(dev, dt).repeat_interleave(N, 0)[:, None]
+        change = (taken - torch.cat([first, taken[:, :-1]], 1)).abs() @ w_comf  # (R, H)
+        steps = H if cfg.comfort_steps == 0 else min(H, cfg.comfort_steps)
+        ret = ret - cfg.comfort_weight * ((change * alive)[:, :steps] @ disc[:steps])
+    return taken, ret, cost, alive[:, -1] * cont[:, -1], (deter, index)
 
 
 @torch.no_grad()
@@ -489,6 +599,7 @@ def plan(
     enabled = cfg.enabled(dev)
     rule_prop = RuleProposals(rule, cfg.rule_imagined) if (cfg.use_rule_expert and rule is not None) else None
     rows = torch.arange(B, device=dev)
+    kernel = None if cfg.kernel == "reference" else packed(dynamics, compiled=cfg.kernel == "compiled")
 
     # -- Stage I: router weights -> candidate split -----------------------------------------------
     g_summary = summarize_memory(memory, B, A, dev, dt)
@@ -535,6 +646,7 @@ def plan(
         critic=critic,
         lagrange_lambda=lagrange_lambda,
         prev_action=prev_action,
+        kernel=kernel,
     )
     labels = expert0
     first_acts, first_ret, first_cost = acts[:, :, 0], ret, cost
@@ -568,6 +680,7 @@ def plan(
                 critic=critic,
                 lagrange_lambda=lagrange_lambda,
                 prev_action=prev_action,
+                kernel=kernel,
             )
 
         # -- Stage III: constraint check and elite selection -------------------------------------
@@ -630,6 +743,7 @@ def plan(
         critic=critic,
         lagrange_lambda=lagrange_lambda,
         prev_action=prev_action,
+        kernel=kernel,
     )
     cand_x = torch.cat([pool_x, mean_x], 1)
     cand_r, cand_c = torch.cat([pool_r, mean_r], 1), torch.cat([pool_c, mean_c], 1)

@@ -29,9 +29,10 @@ Decisions where the paper is silent (docs/WORLD_MODEL.md):
 from __future__ import annotations
 
 import copy
+import functools
 import inspect
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
@@ -120,10 +121,17 @@ class TanhGaussianActor(nn.Module):
         self, feat: torch.Tensor, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised ``(action (..., A), log_prob (...))``."""
+        u, mean, std = self._draw(feat, generator)
+        return torch.tanh(u), _log_prob_u(u, mean, std)
+
+    def _draw(
+        self, feat: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(u, mean, std)`` of :meth:`rsample`'s draw, ``a = tanh(u)``, before the log-probability
+        ``_log_prob_u(u, mean, std)`` (which imagination takes for all its steps at once)."""
         mean, std = self.params(feat)
         eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        u = mean + std * eps
-        return torch.tanh(u), _log_prob_u(u, mean, std)
+        return mean + std * eps, mean, std
 
     def sample(self, feat: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return self.rsample(feat, generator)[0]
@@ -162,6 +170,7 @@ class Trajectory:
     reward: torch.Tensor  # (B, H)
     cost: torch.Tensor  # (B, H)
     cont: torch.Tensor  # (B, H)
+    std: torch.Tensor | None = None  # (B, H, A) the actor's pre-squash std at s_k (metrics), if known
 
 
 class LongTermExpert(nn.Module):
@@ -207,55 +216,114 @@ class LongTermExpert(nn.Module):
         state = {k: v.detach() for k, v in start_state.items()}
         modules = [world_model] if isinstance(world_model, nn.Module) else []
         with frozen(*modules):
+            step = _img_stepper(world_model, generator, self.cfg.imagine_sample)  # frozen weights
             feats = [world_model.features(state)]
-            actions, logps = [], []
+            actions, draws = [], []
             for _ in range(h):
-                a, logp = self.actor.rsample(feats[-1], generator)
-                state = _img_step(world_model, state, a, generator, self.cfg.imagine_sample)
+                u, mean, std = self.actor._draw(feats[-1], generator)
+                a = torch.tanh(u)
+                state = step(state, a)
                 feats.append(world_model.features(state))
                 actions.append(a)
-                logps.append(logp)
+                draws.append((u, mean, std))
+            # the log-probabilities of all draws at once (they are not needed inside the loop)
+            u, mean, std = (torch.stack(x, dim=1) for x in zip(*draws, strict=True))
             feat = torch.stack(feats, dim=1)
-            pred = world_model.predict(feat[:, 1:])
+            nxt = torch.stack(feats[1:], dim=1)  # contiguous, unlike feat[:, 1:]
+            # the "value" objective reads the predictions only as detached weights and targets
+            with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.actor_objective != "value"):
+                pred = world_model.predict(nxt)
         return Trajectory(
             feat=feat,
             action=torch.stack(actions, dim=1),
-            log_prob=torch.stack(logps, dim=1),
+            log_prob=_log_prob_u(u, mean, std),
             reward=pred.reward,
             cost=pred.cost,
             cont=pred.cont,
+            std=std.detach(),
         )
 
     # -- losses ----------------------------------------------------------------------------
+    def losses(
+        self, traj: Trajectory, lagrange_lambda: float | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+        """``(critic_loss, actor_loss, metrics)``: :meth:`critic_loss` and :meth:`actor_loss` of
+        ``traj``, the same values and gradients, with the online critics evaluated once on the
+        ``H + 1`` states rather than on ``s_0..s_{H-1}`` for the one and ``s_1..s_H`` for the other
+        (:class:`_CriticValues` routes each loss's gradient as the two separate calls do)."""
+        if not torch.is_grad_enabled():
+            critic, c_metrics = self.critic_loss(traj)
+            actor, a_metrics = self.actor_loss(traj, lagrange_lambda)
+            return critic, actor, c_metrics | a_metrics
+        params = [p for net in (self.critic_r, self.critic_c) for p in net.parameters() if p.requires_grad]
+        v_r, v_c, v_r_next, v_c_next = _CriticValues.apply(traj.feat, (self.critic_r, self.critic_c), *params)
+        critic, c_metrics = self._critic_loss(traj, v_r, v_c)
+        actor, a_metrics = self._actor_loss(traj, lagrange_lambda, v_r_next, v_c_next)
+        return critic, actor, c_metrics | a_metrics
+
     def critic_loss(self, traj: Trajectory) -> tuple[torch.Tensor, dict[str, float]]:
         """eq. L_critic: ``1/2 E_k alive_k [(v^r(s_k) - V^r_k)^2 + (v^c(s_k) - V^c_k)^2]``."""
+        cur = _rows(traj.feat.detach()[:, :-1])
+        return self._critic_loss(
+            traj, _value(self.critic_r, cur, traj.reward), _value(self.critic_c, cur, traj.cost)
+        )
+
+    def _critic_loss(
+        self, traj: Trajectory, v_r: torch.Tensor, v_c: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """:meth:`critic_loss` given the online critics' values ``(B, H)`` on ``s_0..s_{H-1}``."""
         cfg = self.cfg
-        feat = traj.feat.detach()
         reward, cost, cont = traj.reward.detach(), traj.cost.detach(), traj.cont.detach()
         with torch.no_grad():
-            ret_r = lambda_return(reward, self.target_r(feat[:, 1:]).squeeze(-1), cont, cfg.gamma, cfg.lam)
-            ret_c = lambda_return(cost, self.target_c(feat[:, 1:]).squeeze(-1), cont, cfg.gamma_c, cfg.lam)
+            nxt = _rows(traj.feat[:, 1:])
+            target_r, target_c = _value(self.target_r, nxt, reward), _value(self.target_c, nxt, cost)
+            if cfg.gamma == cfg.gamma_c:  # both returns in one recursion
+                stacked = lambda_return(
+                    torch.stack([reward, cost]),
+                    torch.stack([target_r, target_c]),
+                    cont.expand(2, *cont.shape),
+                    cfg.gamma,
+                    cfg.lam,
+                )
+                ret_r, ret_c = stacked[0], stacked[1]
+            else:
+                ret_r = lambda_return(reward, target_r, cont, cfg.gamma, cfg.lam)
+                ret_c = lambda_return(cost, target_c, cont, cfg.gamma_c, cfg.lam)
             alive = discount_weights(cont, 1.0)
-        v_r = self.critic_r(feat[:, :-1]).squeeze(-1)
-        v_c = self.critic_c(feat[:, :-1]).squeeze(-1)
         err = (v_r - ret_r) ** 2 + (v_c - ret_c) ** 2
         loss = 0.5 * (alive * err).sum() / alive.sum().clamp(min=1.0)
         with torch.no_grad():
-            metrics = {
-                "critic/loss": float(loss.detach()),
-                "critic/reward_value": float(v_r.mean()),
-                "critic/cost_value": float(v_c.mean()),
-                "critic/reward_return": float(ret_r.mean()),
-                "critic/cost_return": float(ret_c.mean()),
-                # E[v^c(s_k)] on the start states: the J_c estimate that eq. L_lag's dual step reads
-                "critic/cost_value_start": float(v_c[:, 0].mean()),
-            }
+            metrics = _floats(
+                {
+                    "critic/loss": loss,
+                    "critic/reward_value": v_r.mean(),
+                    "critic/cost_value": v_c.mean(),
+                    "critic/reward_return": ret_r.mean(),
+                    "critic/cost_return": ret_c.mean(),
+                    # E[v^c(s_k)] on the start states: the J_c estimate that eq. L_lag's dual step reads
+                    "critic/cost_value_start": v_c[:, 0].mean(),
+                }
+            )
         return loss, metrics
 
     def actor_loss(
         self, traj: Trajectory, lagrange_lambda: float | torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """eq. L_actor (module docstring); ``lagrange_lambda`` is used as ``sg(lambda)``."""
+        nxt = _rows(traj.feat[:, 1:])
+        with frozen(self.critic_r, self.critic_c):
+            v_r = _value(self.critic_r, nxt, traj.cont)
+            v_c = _value(self.critic_c, nxt, traj.cont)
+        return self._actor_loss(traj, lagrange_lambda, v_r, v_c)
+
+    def _actor_loss(
+        self,
+        traj: Trajectory,
+        lagrange_lambda: float | torch.Tensor,
+        v_r: torch.Tensor,
+        v_c: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """:meth:`actor_loss` given the frozen critics' values ``(B, H)`` on ``s_1..s_H``."""
         cfg = self.cfg
         lam = (
             lagrange_lambda.detach()
@@ -264,9 +332,6 @@ class LongTermExpert(nn.Module):
         ).to(traj.feat.device)
         w = discount_weights(traj.cont.detach(), cfg.gamma)  # (B, H) weight of the action at s_k
         ent = -traj.log_prob
-        with frozen(self.critic_r, self.critic_c):
-            v_r = self.critic_r(traj.feat[:, 1:]).squeeze(-1)
-            v_c = self.critic_c(traj.feat[:, 1:]).squeeze(-1)
         if cfg.actor_objective == "value":
             keep = traj.cont.detach()
             gain_r, gain_c = keep * v_r, keep * v_c
@@ -276,35 +341,118 @@ class LongTermExpert(nn.Module):
         objective = w * (gain_r - lam * gain_c + cfg.entropy * ent)
         loss = -objective.sum(-1).mean() / traj.log_prob.shape[1]
         with torch.no_grad():
-            _, std = self.actor.params(traj.feat[:, :-1].detach())
-            metrics = {
-                "actor/loss": float(loss.detach()),
-                "actor/entropy": float(ent.mean()),
-                "actor/reward_gain": float(gain_r.mean()),
-                "actor/cost_gain": float(gain_c.mean()),
-                "actor/std": float(std.mean()),
-                "actor/lambda": float(lam),
-                "actor/imag_reward": float(traj.reward.mean()),
-                "actor/imag_cost": float(traj.cost.mean()),
-            }
+            std = traj.std if traj.std is not None else self.actor.params(traj.feat[:, :-1])[1]
+            metrics = _floats(
+                {
+                    "actor/loss": loss,
+                    "actor/entropy": ent.mean(),
+                    "actor/reward_gain": gain_r.mean(),
+                    "actor/cost_gain": gain_c.mean(),
+                    "actor/std": std.mean(),
+                    "actor/lambda": lam.to(loss.dtype),
+                    "actor/imag_reward": traj.reward.mean(),
+                    "actor/imag_cost": traj.cost.mean(),
+                }
+            )
         return loss, metrics
 
     @torch.no_grad()
     def update_targets(self, tau: float | None = None) -> None:
         """Slow critics: ``target <- (1 - tau) target + tau online``."""
         t = self.cfg.target_tau if tau is None else tau
-        for online, target in ((self.critic_r, self.target_r), (self.critic_c, self.target_c)):
-            for p, q in zip(online.parameters(), target.parameters(), strict=True):
-                q.lerp_(p, t)
-            for b, c in zip(online.buffers(), target.buffers(), strict=True):
+        pairs = ((self.critic_r, self.target_r), (self.critic_c, self.target_c))
+        online: list[torch.Tensor] = [p for src, _ in pairs for p in src.parameters()]
+        target: list[torch.Tensor] = [q for _, dst in pairs for q in dst.parameters()]
+        assert len(online) == len(target)
+        torch._foreach_lerp_(target, online, t)  # every parameter in one call
+        for src, dst in pairs:
+            for b, c in zip(src.buffers(), dst.buffers(), strict=True):
                 c.copy_(b)
 
 
-def _img_step(
-    wm: LatentDynamics, state: State, action: torch.Tensor, generator: torch.Generator | None, sample: bool
-) -> State:
-    """``img_step`` with the generator and sampling mode where the world model takes them."""
+class _CriticValues(torch.autograd.Function):
+    """``(v^r, v^c)`` of the online critics on a trajectory's states ``feat (B, H + 1, F)``, from one
+    evaluation on all ``H + 1`` states, returned as the two pairs the losses read:
+
+    - on ``s_0..s_{H-1}``, for the critic loss: gradients reach the critics' parameters only (the
+      states enter as constants, as ``critic_loss`` detaches them);
+    - on ``s_1..s_H``, for the actor loss: gradients reach the states only (the critics enter as
+      constants, as ``actor_loss`` freezes them).
+
+    The backward runs the two gradient passes of the separate evaluations on one saved graph.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        feat: torch.Tensor,
+        critics: tuple[nn.Module, nn.Module],
+        *params: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            x = feat.detach().requires_grad_()
+            rows = x.reshape(-1, x.shape[-1])
+            v = torch.stack([net(rows).reshape(x.shape[:-1]) for net in critics])  # (2, B, H + 1)
+        ctx.graph = (x, v, params)  # type: ignore[attr-defined]
+        ctx.set_materialize_grads(False)
+        out = v.detach()
+        return out[0, :, :-1].clone(), out[1, :, :-1].clone(), out[0, :, 1:].clone(), out[1, :, 1:].clone()
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, *grads: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, ...]:
+        # the saved graph stays until this node goes (a retained outer graph can run this again)
+        x, v, params = ctx.graph  # type: ignore[attr-defined]
+        g_r, g_c, g_r_next, g_c_next = grads
+        needs = ctx.needs_input_grad  # type: ignore[attr-defined]
+        param_grads: tuple[torch.Tensor | None, ...] = (None,) * len(params)
+        feat_grad = None
+        wants_params = params and any(needs[2:]) and (g_r is not None or g_c is not None)
+        wants_feat = needs[0] and (g_r_next is not None or g_c_next is not None)
+        if wants_params:
+            up = torch.zeros_like(v)
+            for i, g in enumerate((g_r, g_c)):
+                if g is not None:
+                    up[i, :, :-1] = g
+            param_grads = torch.autograd.grad(v, params, up, retain_graph=True, allow_unused=True)
+        if wants_feat:
+            up = torch.zeros_like(v)
+            for i, g in enumerate((g_r_next, g_c_next)):
+                if g is not None:
+                    up[i, :, 1:] = g
+            (feat_grad,) = torch.autograd.grad(v, x, up, retain_graph=True)
+        return (feat_grad, None, *param_grads)
+
+
+def _img_stepper(
+    wm: LatentDynamics, generator: torch.Generator | None, sample: bool
+) -> Callable[[State, torch.Tensor], State]:
+    """``img_step(state, action)`` with the generator and sampling mode where the world model takes
+    them (its signature is read once per imagination, not once per step), or the world model's own
+    ``imagine_stepper(generator, sample)`` where it has one (the RSSM's: the same transition and
+    draws, without the state entries imagination does not read)."""
+    stepper = getattr(wm, "imagine_stepper", None)
+    if stepper is not None:
+        return stepper(generator, sample)  # type: ignore[no-any-return]
     params = inspect.signature(wm.img_step).parameters
     if "generator" in params and "sample" in params:
-        return wm.img_step(state, action, generator=generator, sample=sample)  # type: ignore[call-arg]
-    return wm.img_step(state, action)
+        return functools.partial(wm.img_step, generator=generator, sample=sample)  # type: ignore[call-arg]
+    return wm.img_step
+
+
+def _rows(feat: torch.Tensor) -> torch.Tensor:
+    """``(B, H, F)`` features of any strides as contiguous ``(B H, F)`` rows: an MLP on a strided
+    slice such as ``feat[:, 1:]`` runs as a batched matmul per row of B, on rows as one matmul."""
+    return feat.reshape(-1, feat.shape[-1])
+
+
+def _value(net: nn.Module, rows: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A critic on :func:`_rows` output, shaped back like ``like`` ``(B, H)``."""
+    return net(rows).reshape(like.shape)
+
+
+def _floats(scalars: dict[str, torch.Tensor]) -> dict[str, float]:
+    """0-d tensors to floats in one conversion (one stack and one ``tolist``, not one sync each)."""
+    values = torch.stack([v.detach().reshape(()) for v in scalars.values()]).tolist()
+    return dict(zip(scalars, values, strict=True))

@@ -35,7 +35,9 @@ grid is uniform in ``symlog(c / cost_scale)`` so that the small risk-field costs
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -45,7 +47,6 @@ from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT
 from wmrmoe_ray.core.networks import (
     MLP,
     TwoHot,
-    categorical_kl,
     mode_onehot,
     sample_onehot,
     symexp,
@@ -217,11 +218,45 @@ class RSSMWorldModel(nn.Module):
         logits = self._logits(self.prior_net(deter))
         return {"deter": deter, "stoch": self._draw(logits, generator, sample), "logits": logits}
 
+    def imagine_stepper(
+        self, generator: torch.Generator | None = None, sample: bool = True
+    ) -> Callable[[State, torch.Tensor], State]:
+        """``(state, action) -> state``: :meth:`img_step` for imagination in training.
+
+        The same transition with the same draws from ``generator``, computed the way
+        :meth:`observe` computes its steps (the class drawn from the unimix probabilities, the
+        GRU's gates with one ``lerp``, the layers called as functions); the state holds ``deter``
+        and ``stoch`` only (the prior's log-probabilities are left out: imagination reads none).
+        Tensors derived from the parameters are taken when the stepper is made: make it where the
+        parameters are as the steps should see them (e.g. inside ``frozen``).
+        """
+        cell = _Cell(self)
+
+        def step(state: State, action: torch.Tensor) -> State:
+            deter = cell.gru(cell.img_in(state["stoch"].flatten(-2), action), state["deter"])
+            probs = cell.probs(cell.prior(deter))
+            if sample:
+                shape = (*probs.shape[:-1], 1)
+                u = torch.rand(shape, generator=generator, device=probs.device, dtype=probs.dtype)
+                idx = _cdf_index(probs, u)
+            else:
+                idx = probs.argmax(-1, keepdim=True)
+            return {"deter": deter, "stoch": _onehot_st(probs, idx)}
+
+        return step
+
     def predict(self, feat: torch.Tensor) -> Prediction:
-        reward = self.reward_bins.mean(self.reward_head(feat))
-        cost = self.cost_bins.mean(self.cost_head(feat), self._cost_shift)
-        cont = torch.sigmoid(self.cont_head(feat).squeeze(-1))
-        return Prediction(reward=reward, cost=cost, cont=cont)
+        return self._prediction(
+            self.reward_head(feat), self.cost_head(feat), self.cont_head(feat).squeeze(-1)
+        )
+
+    def _prediction(
+        self, reward_logits: torch.Tensor, cost_logits: torch.Tensor, cont_logit: torch.Tensor
+    ) -> Prediction:
+        """:meth:`predict` from the heads' outputs (the loss reuses those of its own head calls)."""
+        reward = self.reward_bins.mean(reward_logits)
+        cost = self.cost_bins.mean(cost_logits, self._cost_shift)
+        return Prediction(reward=reward, cost=cost, cont=torch.sigmoid(cont_logit))
 
     def decode(self, feat: torch.Tensor) -> torch.Tensor:
         return symexp(self.decoder(feat)).clamp(-1.0, 1.0)
@@ -259,21 +294,67 @@ class RSSMWorldModel(nn.Module):
         state: State | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[State, State]:
-        """Posteriors and priors ``(B, T, ...)`` along sequences; ``state`` is the one before ``t = 0``."""
+        """Posteriors and priors ``(B, T, ...)`` along sequences; ``state`` is the one before ``t = 0``.
+
+        Step by step this is :meth:`obs_step` (``sample=True``) with the same uniform numbers drawn
+        from ``generator``, rearranged so that the sequential loop holds only the recurrence
+        ``(h, z) -> (h', z')``; in exact arithmetic the outputs and their gradients are the same:
+
+        - all steps at once: the encoder, the resets of the previous action, and the halves of the
+          image input layer and of the posterior's first layer that read the action and the
+          embedding (those layers are linear in the concatenation ``[z, a]`` and ``[h, embed]``);
+        - after the loop, on all steps at once: the prior head and the prior's sample (nothing in
+          the recurrence reads them), and the log of the posterior's probabilities;
+        - one ``torch.rand`` for the uniforms of every sample, in the per-step order (prior, then
+          posterior at each step; on the CPU consecutive draws are slices of one larger draw);
+        - each posterior class drawn from its unimix probabilities themselves (``obs_step`` takes
+          the softmax of their logarithm: the same distribution) and the GRU's gates written with
+          one ``lerp`` and the update gate's ``-1`` folded into its normalisation's bias.
+        """
         b, t = is_first.shape
         assert obs.shape[:2] == (b, t) and prev_action.shape[:2] == (b, t), (obs.shape, prev_action.shape)
+        cfg = self.cfg
+        resets = is_first.any(0).tolist()
+        init = self.initial_state(b) if state is None or any(resets) else None
         if state is None:
-            state = self.initial_state(b)
-        embed = self.encoder(symlog(obs))  # all steps at once: only the recurrence is sequential
-        posts: list[State] = []
-        priors: list[State] = []
+            state = init
+        assert state is not None
+        embed = self.encoder(symlog(obs))
+        action = prev_action * (1.0 - is_first.to(prev_action.dtype))[..., None]  # a_{t-1}, 0 at a reset
+        # the input-only halves for all steps, time-major so that step i's slice is contiguous
+        cell = _Cell(self)
+        img_pre, post_pre = cell.input_parts(action.transpose(0, 1), embed.transpose(0, 1))
+        u = torch.rand(
+            (t, 2, b, cfg.stoch_groups, 1), generator=generator, device=embed.device, dtype=embed.dtype
+        )
+        u_post = u[:, 1].unbind(0)
+        deter, stoch = state["deter"], state["stoch"]
+        deters, stochs, raws, probs_seq = [], [], [], []
         for i in range(t):
-            s, a = self._reset(state, prev_action[:, i], is_first[:, i])
-            prior = self.img_step(s, a, generator)
-            state = self._posterior(prior["deter"], embed[:, i], generator, True)
-            posts.append(state)
-            priors.append(prior)
-        return _stack(posts), _stack(priors)
+            if resets[i]:
+                assert init is not None
+                m = is_first[:, i, None]
+                deter = torch.where(m, init["deter"], deter)
+                stoch = torch.where(m[..., None], init["stoch"], stoch)
+            deter = cell.gru(cell.img_in_rest(img_pre[i], stoch.flatten(-2)), deter)
+            raw = cell.post_rest(post_pre[i], deter)
+            probs = cell.probs(raw)
+            stoch = _onehot_st(probs, _cdf_index(probs, u_post[i]))
+            deters.append(deter)
+            stochs.append(stoch)
+            raws.append(raw)
+            probs_seq.append(probs)
+        deter_seq = torch.stack(deters, 1)
+        post_logits = self._log_probs(torch.stack(raws, 1), torch.stack(probs_seq, 1))
+        prior_raw = cell.prior(deter_seq)
+        prior_probs = cell.probs(prior_raw)
+        posts = {"deter": deter_seq, "stoch": torch.stack(stochs, 1), "logits": post_logits}
+        priors = {
+            "deter": deter_seq,
+            "stoch": _onehot_st(prior_probs, _cdf_index(prior_probs, u[:, 0].transpose(0, 1))),
+            "logits": self._log_probs(prior_raw, prior_probs),
+        }
+        return posts, priors
 
     def rollout(
         self,
@@ -308,13 +389,13 @@ class RSSMWorldModel(nn.Module):
         posts, priors = self.observe(obs, batch["prev_action"], is_first)
         feat = self.features(posts)
         recon = (self.decoder(feat) - symlog(obs)).pow(2).sum(-1)
-        reward_l = self.reward_bins.loss(self.reward_head(feat), reward)
-        cost_w = torch.where(cost >= cfg.cost_pos_threshold, cfg.cost_pos_weight, 1.0)
-        cost_l = self.cost_bins.loss(self.cost_head(feat), cost) * cost_w
+        reward_logits, cost_logits = self.reward_head(feat), self.cost_head(feat)
         cont_logit = self.cont_head(feat).squeeze(-1)
+        reward_l = self.reward_bins.loss(reward_logits, reward)
+        cost_w = torch.where(cost >= cfg.cost_pos_threshold, cfg.cost_pos_weight, 1.0)
+        cost_l = self.cost_bins.loss(cost_logits, cost) * cost_w
         cont_l = F.binary_cross_entropy_with_logits(cont_logit, cont.to(cont_logit.dtype), reduction="none")
-        kl_dyn = categorical_kl(posts["logits"].detach(), priors["logits"])
-        kl_rep = categorical_kl(posts["logits"], priors["logits"].detach())
+        kl_dyn, kl_rep = _balanced_kl(posts["logits"], priors["logits"])
         terms = {
             "recon": (cfg.recon_weight, recon),
             "reward": (cfg.reward_weight, reward_l),
@@ -323,25 +404,32 @@ class RSSMWorldModel(nn.Module):
             "kl_dyn": (cfg.kl_dyn, kl_dyn.clamp(min=cfg.free_nats)),
             "kl_rep": (cfg.kl_rep, kl_rep.clamp(min=cfg.free_nats)),
         }
-        total = sum((w * v.mean() for w, v in terms.values()), torch.zeros((), device=feat.device))
+        means = {k: v.mean() for k, (_, v) in terms.items()}
+        total = sum((w * means[k] for k, (w, _) in terms.items()), torch.zeros((), device=feat.device))
         with torch.no_grad():
-            pred = self.predict(feat)
-            metrics = {f"wm/{k}": float(v.mean()) for k, (_, v) in terms.items()}
-            metrics |= {
-                "wm/loss": float(total.detach()),
-                "wm/kl": float(kl_dyn.mean()),
-                "wm/reward_mae": float((pred.reward - reward).abs().mean()),
-                "wm/cost_mae": float((pred.cost - cost).abs().mean()),
-                "wm/cont_acc": float(((pred.cont > 0.5) == (cont > 0.5)).float().mean()),
-                "wm/post_entropy": float(_entropy(posts["logits"]).mean()),
-                "wm/prior_entropy": float(_entropy(priors["logits"]).mean()),
+            pred = self._prediction(reward_logits, cost_logits, cont_logit)
+            scalars = {f"wm/{k}": v for k, v in means.items()}
+            scalars |= {
+                "wm/loss": total,
+                "wm/kl": kl_dyn.mean(),
+                "wm/reward_mae": (pred.reward - reward).abs().mean(),
+                "wm/cost_mae": (pred.cost - cost).abs().mean(),
+                "wm/cont_acc": ((pred.cont > 0.5) == (cont > 0.5)).float().mean(),
+                "wm/post_entropy": _entropy(posts["logits"]).mean(),
+                "wm/prior_entropy": _entropy(priors["logits"]).mean(),
             }
+            metrics = dict(zip(scalars, torch.stack(list(scalars.values())).tolist(), strict=True))
         return total, metrics, {k: v.detach() for k, v in posts.items()}
 
     # -- internals -------------------------------------------------------------------------
     def _logits(self, flat: torch.Tensor) -> torch.Tensor:
         shaped = flat.reshape(*flat.shape[:-1], self.cfg.stoch_groups, self.cfg.stoch_classes)
         return unimix_logits(shaped, self.cfg.unimix)
+
+    def _log_probs(self, raw: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
+        """:meth:`_logits` of ``raw`` given its probabilities ``probs`` (their log, or ``log_softmax``
+        without unimix, where a probability can underflow to 0)."""
+        return torch.log(probs) if self.cfg.unimix > 0 else torch.log_softmax(raw, dim=-1)
 
     @staticmethod
     def _draw(logits: torch.Tensor, generator: torch.Generator | None, sample: bool) -> torch.Tensor:
@@ -368,8 +456,116 @@ class RSSMWorldModel(nn.Module):
         return out, prev_action * (1.0 - first[:, None])
 
 
-def _stack(states: list[State]) -> State:
-    return {k: torch.stack([s[k] for s in states], dim=1) for k in states[0]}
+class _Cell:
+    """The RSSM's per-step layers for the sequential loops of training (:meth:`RSSMWorldModel.observe`,
+    :meth:`RSSMWorldModel.imagine_stepper`), as functions of the model's tensors.
+
+    The same layers as ``img_in``, ``gru``, ``prior_net`` and ``post_net`` with fewer operations
+    per step: the layers called as functions; the GRU's update-gate ``-1`` folded into the bias of
+    its normalisation and its output as one ``lerp``; unimix as one ``lerp``; and the linear layers
+    on ``[z, a]`` and ``[h, embed]`` split into the columns of the state (per step) and those of the
+    inputs (:meth:`input_parts`, all steps at once). In exact arithmetic every output equals the
+    modules'; tensors derived from the parameters are taken when the cell is made.
+    """
+
+    def __init__(self, wm: RSSMWorldModel) -> None:
+        cfg = wm.cfg
+        s_dim, d = cfg.stoch_dim, cfg.deter
+        self.shape = (cfg.stoch_groups, cfg.stoch_classes)
+        self.unimix = cfg.unimix
+        self.uniform = wm.h0.new_full((), 1.0 / cfg.stoch_classes)
+        img_lin, self.img_norm = _linear_norm(wm.img_in)
+        post_lin, self.post_norm = _linear_norm(wm.post_net.body)
+        prior_lin, self.prior_norm = _linear_norm(wm.prior_net.body)
+        self.img_w, self.img_b = img_lin.weight, img_lin.bias
+        self.img_w_state = img_lin.weight[:, :s_dim].t()  # (Z, hidden): the z columns
+        self.img_w_action = img_lin.weight[:, s_dim:]
+        self.post_w_state = post_lin.weight[:, :d].t()  # (deter, hidden): the h columns
+        self.post_w_embed, self.post_b = post_lin.weight[:, d:], post_lin.bias
+        self.post_out = (wm.post_net.out.weight, wm.post_net.out.bias)
+        self.prior_lin = (prior_lin.weight, prior_lin.bias)
+        self.prior_out = (wm.prior_net.out.weight, wm.prior_net.out.bias)
+        self.gru_w = wm.gru.linear.weight
+        norm = wm.gru.norm
+        bias = norm.bias - torch.cat([norm.bias.new_zeros(2 * d), norm.bias.new_ones(d)])
+        self.gru_norm = (norm.normalized_shape, norm.weight, bias, norm.eps)
+
+    def input_parts(
+        self, action: torch.Tensor, embed: torch.Tensor
+    ) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+        """The action and embedding columns (with the biases) of the image input layer and of the
+        posterior's first layer, for ``(T, B, ...)`` inputs: ``T`` slices each."""
+        img = F.linear(action, self.img_w_action, self.img_b)
+        post = F.linear(embed, self.post_w_embed, self.post_b)
+        return img.unbind(0), post.unbind(0)
+
+    def img_in(self, stoch_flat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = F.linear(torch.cat([stoch_flat, action], -1), self.img_w, self.img_b)
+        return F.silu(F.layer_norm(x, *self.img_norm))
+
+    def img_in_rest(self, action_part: torch.Tensor, stoch_flat: torch.Tensor) -> torch.Tensor:
+        """``img_in`` on ``(B, Z)`` given its action part from :meth:`input_parts`."""
+        return F.silu(F.layer_norm(torch.addmm(action_part, stoch_flat, self.img_w_state), *self.img_norm))
+
+    def gru(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        parts = F.layer_norm(F.linear(torch.cat([x, h], -1), self.gru_w), *self.gru_norm)
+        reset, cand, update = parts.chunk(3, dim=-1)
+        return torch.lerp(h, torch.tanh(torch.sigmoid(reset) * cand), torch.sigmoid(update))
+
+    def prior(self, deter: torch.Tensor) -> torch.Tensor:
+        """The prior head's raw output ``(..., G, C)``."""
+        hid = F.silu(F.layer_norm(F.linear(deter, *self.prior_lin), *self.prior_norm))
+        raw = F.linear(hid, *self.prior_out)
+        return raw.reshape(*raw.shape[:-1], *self.shape)
+
+    def post_rest(self, embed_part: torch.Tensor, deter: torch.Tensor) -> torch.Tensor:
+        """The posterior head's raw output ``(B, G, C)`` given its embedding part from :meth:`input_parts`."""
+        hid = F.silu(F.layer_norm(torch.addmm(embed_part, deter, self.post_w_state), *self.post_norm))
+        raw = F.linear(hid, *self.post_out)
+        return raw.reshape(*raw.shape[:-1], *self.shape)
+
+    def probs(self, raw: torch.Tensor) -> torch.Tensor:
+        """The probabilities whose log is ``RSSMWorldModel._logits(raw)``: ``(1 - u) softmax + u / C``."""
+        probs = torch.softmax(raw, dim=-1)
+        return torch.lerp(probs, self.uniform, self.unimix) if self.unimix > 0 else probs
+
+
+def _linear_norm(blocks: nn.Module) -> tuple[nn.Linear, tuple[Any, ...]]:
+    """The ``Linear`` that opens ``blocks`` (a ``Sequential`` of Linear, LayerNorm, SiLU) and the
+    arguments of ``F.layer_norm`` after the input for the ``LayerNorm`` that follows it."""
+    lin, norm = blocks[0], blocks[1]  # type: ignore[index]
+    assert isinstance(lin, nn.Linear) and isinstance(norm, nn.LayerNorm), (lin, norm)
+    return lin, (norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+def _cdf_index(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``(..., 1)`` index of the class whose CDF interval under ``probs (..., C)`` holds ``u (..., 1)``:
+    the number of CDF values below ``u`` (as :func:`sample_onehot` counts them), the last class if
+    rounding leaves the CDF's end below ``u`` (only the first ``C - 1`` values are searched)."""
+    cdf = probs.detach()[..., :-1].cumsum(-1)
+    return torch.searchsorted(cdf, u if u.is_contiguous() else u.contiguous())
+
+
+def _onehot_st(probs: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """One-hot ``(..., C)`` at ``idx (..., 1)``, with the straight-through gradient of ``probs``."""
+    sg = probs.detach()
+    return probs + torch.zeros_like(sg).scatter_(-1, idx, 1.0).sub_(sg)
+
+
+def _balanced_kl(post: torch.Tensor, prior: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(KL[sg(q) || p], KL[q || sg(p)])`` summed over the groups, from log-probabilities.
+
+    Equal to ``categorical_kl`` on the two pairs, without its ``log_softmax``: the latents' logits
+    are already normalised log-probabilities (after unimix). The gradients with respect to the
+    heads' parameters are the same: the renormalisation only changes the gradient with respect to
+    the log-probabilities by multiples of the probabilities, which the softmax that made them
+    maps to zero.
+    """
+    q = post.exp()
+    q_sg, post_sg, prior_sg = q.detach(), post.detach(), prior.detach()
+    kl_dyn = (q_sg * (post_sg - prior)).sum(-1).sum(-1)
+    kl_rep = (q * (post - prior_sg)).sum(-1).sum(-1)
+    return kl_dyn, kl_rep
 
 
 def _entropy(logits: torch.Tensor) -> torch.Tensor:

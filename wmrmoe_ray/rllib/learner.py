@@ -5,10 +5,15 @@ long-term expert (``LongTermExpert``), the router distillation (``router.gate_lo
 step on lambda (``Lagrange.update``) are all core functions. Each loss only reaches its own
 parameters (the actor loss gives zero gradient to the world model, a core test proves it), so one
 backward pass of their sum feeds four optimizers.
+
+Per update the learner's own work is kept to few tensor operations: fused Adam steps, the gradient
+clip's norms and scaling over all of an optimizer's gradients at once, and no second per-parameter
+finiteness check where the clip's norms already show every gradient finite.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -31,6 +36,7 @@ class WMRMoETorchLearner(TorchLearner):
         self._cost_estimate: dict[str, float] = {}
         self._updates = 0
         self._env_steps = 0  # from the last update's timesteps (router_start_steps)
+        self._finite: dict[str, bool] = {}  # module id -> this update's clip norms were all finite
 
     def _lag(self, module_id: str) -> Lagrange:
         if module_id not in self._lagrange:
@@ -53,7 +59,7 @@ class WMRMoETorchLearner(TorchLearner):
             self.register_optimizer(
                 module_id=module_id,
                 optimizer_name=name,
-                optimizer=torch.optim.Adam(params, lr=lr, eps=eps),
+                optimizer=_adam(params, lr, eps),
                 params=params,
                 lr_or_lr_schedule=lr,
             )
@@ -68,14 +74,32 @@ class WMRMoETorchLearner(TorchLearner):
             "critic": cfg.expert.grad_clip,
             "router": cfg.router.grad_clip,
         }
+        finite = True
         for name, optimizer in self.get_optimizers_for_module(module_id=module_id):
             grads = self.filter_param_dict_for_optimizer(module_gradients_dict, optimizer)
             grads = {k: g for k, g in grads.items() if g is not None}
             if grads:
-                norm = _clip(list(grads.values()), clip[name])
-                self.metrics.log_value((module_id, f"grad_norm/{name}"), float(norm), window=1)
+                norm = float(_clip(list(grads.values()), clip[name]))
+                finite = finite and math.isfinite(norm)
+                self.metrics.log_value((module_id, f"grad_norm/{name}"), norm, window=1)
             module_gradients_dict.update(grads)
+        self._finite[module_id] = finite
         return module_gradients_dict
+
+    def apply_gradients(self, gradients_dict: dict) -> None:
+        """TorchLearner's step of every optimizer, without its two finiteness checks per parameter
+        where the clip's norms were finite for every module (a non-finite gradient makes its norm
+        non-finite); otherwise, or with lr schedulers or grad scalers, TorchLearner's own."""
+        finite = all(self._finite.get(m, False) for m in self._module_optimizers)
+        self._finite = {}
+        if not finite or self._lr_scheduler_classes is not None or self._grad_scalers is not None:
+            super().apply_gradients(gradients_dict)
+            return
+        for pid, grad in gradients_dict.items():
+            self._params[pid].grad = grad
+        for module_id, optimizer_names in self._module_optimizers.items():
+            for optimizer_name in optimizer_names:
+                self.get_optimizer(module_id, optimizer_name).step()
 
     def compute_loss_for_module(
         self, *, module_id: str, config: Any = None, batch: dict, fwd_out: dict
@@ -95,10 +119,9 @@ class WMRMoETorchLearner(TorchLearner):
             pick = torch.randperm(batch["obs"].shape[0] * batch["obs"].shape[1])[:n_start]
             imag_start = {k: v[pick] for k, v in start.items()}
         traj = mod.expert.imagine(mod.world_model, imag_start)
-        critic_loss, critic_metrics = mod.expert.critic_loss(traj)
-        actor_loss, actor_metrics = mod.expert.actor_loss(traj, mod.lagrange_lambda)
-        metrics |= critic_metrics | actor_metrics
-        self._cost_estimate[module_id] = critic_metrics["critic/cost_value_start"]
+        critic_loss, actor_loss, expert_metrics = mod.expert.losses(traj, mod.lagrange_lambda)
+        metrics |= expert_metrics
+        self._cost_estimate[module_id] = expert_metrics["critic/cost_value_start"]
 
         # Router distillation on the replayed steps where the planner acted.
         total = wm_loss + critic_loss + actor_loss
@@ -146,9 +169,18 @@ class WMRMoETorchLearner(TorchLearner):
                     mod.lagrange_updates.fill_(lag.updates)
 
 
+def _adam(params: list[torch.nn.Parameter], lr: float, eps: float) -> torch.optim.Adam:
+    """Adam with its fused kernel (one operation per step, not several per parameter) where the
+    parameters' device has one; the same update rule as the default implementation."""
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except RuntimeError:
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
+
+
 def _clip(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
-    norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    """Scale ``grads`` in place to a global 2-norm of at most ``max_norm``; returns the norm before."""
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
     scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(scale)
+    torch._foreach_mul_(grads, scale)
     return norm

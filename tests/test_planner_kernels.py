@@ -1,0 +1,155 @@
+"""The packed imagination kernels plan what the reference (protocol) path plans.
+
+``planner.kernel="reference"`` steps through ``LatentDynamics`` (``img_step``, ``features``,
+``predict``) as the planner always did; ``"fused"`` and ``"compiled"`` run the RSSM's packed step
+(core/imagination.py). For fixed seeds, weights and inputs the plans, traces and executed actions
+must agree to float32 rounding, over several decisions (the memory expert carries each into the
+next), with every expert, the comfort term, the speed value and the shield on.
+"""
+
+import dataclasses
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from wmrmoe_ray.bench.planner import scene
+from wmrmoe_ray.core.config import MethodConfig, build_parts
+from wmrmoe_ray.core.imagination import PackedRSSM
+from wmrmoe_ray.core.planner import PlanResult, plan
+
+# a small RSSM with the cpu preset's structure, at a planning shape with several iterations
+SMALL = {
+    "world_model": {"deter": 32, "stoch_groups": 4, "stoch_classes": 8, "hidden": 32, "head_hidden": 32},
+    "expert": {"hidden": 32, "critic_hidden": 32},
+    "router": {"hidden": 16},
+    "planner": {"horizon": 6, "candidates": 48, "iterations": 3, "elites": 8, "components": 3},
+}
+
+
+def _setup(preset: str, overrides: dict, batch: int, seed: int = 0):
+    cfg = MethodConfig.from_preset(preset, overrides)
+    torch.manual_seed(seed)
+    parts = build_parts(cfg)
+    for m in (parts.world_model, parts.expert, parts.router):
+        m.eval()
+    obs = scene(batch)
+    obs[1:, 2] += 0.1 * torch.arange(1, batch)  # the envs differ
+    with torch.no_grad():
+        state, _ = parts.world_model.obs_step(
+            parts.world_model.initial_state(batch),
+            torch.zeros(batch, 2),
+            obs,
+            torch.ones(batch, dtype=torch.bool),
+            generator=torch.Generator().manual_seed(seed + 1),
+        )
+    return cfg, parts, obs, state
+
+
+def _decisions(cfg, parts, obs, state, kernel: str, n: int = 3) -> list[PlanResult]:
+    pc = dataclasses.replace(cfg.planner, kernel=kernel)
+    gen = torch.Generator().manual_seed(7)
+    kw = dict(
+        generator=gen,
+        actor=parts.expert.actor,
+        rule=parts.rule,
+        router=parts.router,
+        lagrange_lambda=0.3,
+        critic=parts.expert.values if pc.terminal_value else None,
+    )
+    out: list[PlanResult] = []
+    memory, prev = None, None
+    for _ in range(n):
+        r = plan(parts.world_model, state, obs, pc, memory=memory, prev_action=prev, **kw)
+        out.append(r)
+        memory, prev = r.memory, r.action
+    return out
+
+
+def _assert_same(ref: list[PlanResult], new: list[PlanResult]) -> None:
+    for a, b in zip(ref, new, strict=True):
+        torch.testing.assert_close(b.action, a.action, rtol=1e-4, atol=1e-5)
+        for name in a.trace._fields:
+            x, y = getattr(a.trace, name), getattr(b.trace, name)
+            if x.dtype in (torch.bool, torch.long):
+                assert torch.equal(x, y), name
+            else:
+                torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4, msg=name)
+        torch.testing.assert_close(b.memory.gmm.means, a.memory.gmm.means, rtol=1e-4, atol=1e-5)
+
+
+def test_packed_step_equals_img_step_and_predict():
+    cfg = MethodConfig.from_preset("cpu")
+    torch.manual_seed(0)
+    wm = build_parts(cfg).world_model.eval()
+    R, G, C = 64, cfg.world_model.stoch_groups, cfg.world_model.stoch_classes
+    state = {
+        "deter": torch.randn(R, cfg.world_model.deter),
+        "stoch": F.one_hot(torch.randint(0, C, (R, G)), C).float(),
+    }
+    kernel = PackedRSSM(wm)
+    deter, index, z_in = kernel.start(state, 1)
+    g_ref, g_new = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    s = state
+    with torch.no_grad():
+        for _ in range(8):
+            a = torch.rand(R, 2, generator=g_ref) * 2 - 1
+            torch.rand(R, 2, generator=g_new)  # keep both streams in step
+            s = wm.img_step(s, a, generator=g_ref)
+            feat = wm.features(s)
+            pred = wm.predict(feat)
+            out = kernel.step(deter, z_in, a, g_new)
+            deter, index, z_in = out.deter, out.classes, out.z_in
+            assert torch.equal(out.classes, s["stoch"].argmax(-1))
+            torch.testing.assert_close(out.deter, s["deter"], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(kernel.features(deter, index), feat, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(out.reward, pred.reward, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(out.cost, pred.cost, rtol=1e-4, atol=1e-6)
+            torch.testing.assert_close(out.cont, pred.cont, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("preset", "overrides", "batch"),
+    [
+        ("cpu", {}, 2),  # the cpu preset as it is: comfort, speed value, shield, top component
+        ("debug", {}, 3),
+        ("debug", {"world_model": {"head_layers": 0}, "planner": {"imagine_sample": False}}, 2),
+        ("debug", {"world_model": {"head_layers": 2, "unimix": 0.0}, "expert": {"horizon": 3}}, 2),
+        ("cpu", dict(SMALL, planner={**SMALL["planner"], "terminal_value": True}), 2),
+        (
+            "cpu",
+            {
+                **SMALL,
+                "planner": {
+                    **SMALL["planner"],
+                    "infeasible_action": "lowest_cost",
+                    "accel_envelope": 0.0,
+                    "comfort_weight": 0.0,
+                    "speed_value_steps": 0,
+                    "execute": "best_plan",
+                },
+            },
+            1,
+        ),
+    ],
+)
+def test_fused_kernel_plans_what_the_reference_plans(preset, overrides, batch):
+    cfg, parts, obs, state = _setup(preset, overrides, batch)
+    ref = _decisions(cfg, parts, obs, state, "reference")
+    new = _decisions(cfg, parts, obs, state, "fused")
+    _assert_same(ref, new)
+    # the comparison can fail: another seed's plans differ from these
+    other = _decisions(cfg, parts, obs, state.copy() | {"deter": state["deter"] + 0.5}, "fused")
+    assert not all(torch.equal(a.trace.plan, b.trace.plan) for a, b in zip(ref, other, strict=True))
+
+
+def test_compiled_kernel_plans_what_the_eager_kernel_plans():
+    cfg, parts, obs, state = _setup("cpu", SMALL, 2)
+    ref = _decisions(cfg, parts, obs, state, "reference")
+    compiled = _decisions(cfg, parts, obs, state, "compiled")
+    _assert_same(ref, compiled)
+
+
+def test_kernel_setting_is_validated():
+    with pytest.raises(Exception, match=r"planner\.kernel"):
+        MethodConfig.from_preset("debug", {"planner": {"kernel": "fast"}})

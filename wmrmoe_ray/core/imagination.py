@@ -1,0 +1,323 @@
+"""The RSSM's imagination step packed for planning: one fused step for all candidates.
+
+GMM-CCEM spends almost all its time in ``H x I`` imagination steps over ``B x N`` candidates, each
+an ``img_step`` of the prior plus the reward, cost and continuation heads. Written through the
+generic :class:`~wmrmoe_ray.core.protocols.LatentDynamics` protocol a step is some 60 small torch
+operations, and the one-hot stochastic latent ``z`` enters four matrix products as dense input.
+:class:`PackedRSSM` computes the same step with:
+
+- ``z`` kept as its class indices ``(R, G)``: the products of the weights with the one-hot ``z``
+  (the prior's input layer and the three heads' first layers) are one ``embedding_bag`` sum over
+  ``G`` table rows, not a dense ``(G C)``-wide product (the same sums in another order);
+- the layers' biases folded into that table (1/G of a bias in each group's rows);
+- the categorical draw made from the unimix probabilities themselves (the reference takes the
+  softmax of their logarithm, which is the same distribution), with the same uniform numbers drawn
+  from the same generator in the same order as :meth:`RSSMWorldModel.img_step`;
+- the step a pure function of tensors (:func:`fused_step`), so ``torch.compile`` can fuse its
+  elementwise work (``compiled=True``); eager and compiled steps compute the same values. With
+  ``compiled=True`` the closed-loop experts' per-step work (the rule expert on the decoded state,
+  the actor's action) is compiled too, for any number of rows: eager, each is a few hundred small
+  operations on a few hundred rows.
+
+The weights are read from the model when a :class:`PackedRSSM` is built (once per decision: an
+env runner's weights change between decisions); building costs a few small copies.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from wmrmoe_ray.core.protocols import LatentActor, Prediction, State
+from wmrmoe_ray.core.rule_expert import RuleExpert
+from wmrmoe_ray.core.sac_lag import TanhGaussianActor
+from wmrmoe_ray.core.world_model import RSSMWorldModel
+
+
+class Block(NamedTuple):
+    """One ``Linear -> LayerNorm -> SiLU`` block, the weight transposed for ``x @ w``."""
+
+    w: torch.Tensor  # (in, out)
+    b: torch.Tensor
+    ln_w: torch.Tensor
+    ln_b: torch.Tensor
+    eps: float
+
+
+class StepWeights(NamedTuple):
+    """Everything :func:`fused_step` reads, as plain tensors (inputs of a compiled graph)."""
+
+    in_w_action: torch.Tensor  # (A, hidden): the action rows of the prior's input layer
+    in_ln: tuple[torch.Tensor, torch.Tensor]
+    gru_w: torch.Tensor  # (hidden + deter, 3 deter)
+    gru_ln: tuple[torch.Tensor, torch.Tensor]
+    prior_body: tuple[Block, ...]
+    prior_out: tuple[torch.Tensor, torch.Tensor]
+    # (G C, hidden + 3 head_hidden): z's columns of the input layer and of the heads' first layers,
+    # each row also holding 1/G of those layers' biases (a sum over the G groups adds each once)
+    table: torch.Tensor
+    offsets: torch.Tensor  # (G,) long: g * C
+    heads_w: tuple[torch.Tensor, ...]  # per head (deter, head_hidden): the first layer on h
+    # (or, without hidden layers, one (deter, 2 bins + 1) output layer of all three)
+    heads_ln: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per head: its first LayerNorm
+    head_rest: tuple[tuple[Block, ...], ...]  # per head: its later hidden layers
+    head_out: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per head: (w, b) of its output layer
+    reward_values: torch.Tensor  # (bins,)
+    cost_values: torch.Tensor  # (bins,)
+    cost_shift: torch.Tensor  # (bins,) subtracted from the cost logits (zeros when not unweighting)
+
+
+class StepSpec(NamedTuple):
+    """The static part of a step (Python numbers: part of a compiled graph's key)."""
+
+    groups: int
+    classes: int
+    hidden: int
+    deter: int
+    head_hidden: int
+    head_layers: int
+    unimix: float
+    eps_in: float
+    eps_gru: float
+    eps_heads: float
+    sample: bool
+
+
+class ImagStep(NamedTuple):
+    """One imagined step for R rows."""
+
+    deter: torch.Tensor  # (R, deter) h_{k+1}
+    classes: torch.Tensor  # (R, G) long: the classes of z_{k+1}
+    z_in: torch.Tensor  # (R, hidden): z_{k+1}'s contribution to the next step's input layer
+    reward: torch.Tensor  # (R,)
+    cost: torch.Tensor  # (R,)
+    cont: torch.Tensor  # (R,)
+
+
+def _ln(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, eps: float) -> torch.Tensor:
+    return F.layer_norm(x, (x.shape[-1],), w, b, eps)
+
+
+def fused_step(
+    weights: StepWeights,
+    spec: StepSpec,
+    deter: torch.Tensor,
+    z_in: torch.Tensor,
+    action: torch.Tensor,
+    u: torch.Tensor | None,
+) -> ImagStep:
+    """``s_{k+1} ~ p(. | s_k, a_k)`` and the heads at ``s_{k+1}``, for R rows (module docstring).
+
+    ``z_in`` is ``z_k``'s contribution to the input layer (from the previous step, or
+    :meth:`PackedRSSM.start`); ``u (R, G, 1)`` the uniform numbers of the categorical draw
+    (None: the most likely class, ``sample=False``).
+    """
+    w = weights
+    R = deter.shape[0]
+    G, C = spec.groups, spec.classes
+    x = torch.addmm(z_in, action, w.in_w_action)
+    x = F.silu(_ln(x, *w.in_ln, spec.eps_in))
+    parts = _ln(torch.cat([x, deter], -1) @ w.gru_w, *w.gru_ln, spec.eps_gru)
+    reset, cand, update = parts.chunk(3, dim=-1)
+    cand = torch.tanh(torch.sigmoid(reset) * cand)
+    update = torch.sigmoid(update - 1.0)
+    h = update * cand + (1.0 - update) * deter
+    y = h
+    for lw, lb, lnw, lnb, eps in w.prior_body:
+        y = F.silu(_ln(torch.addmm(lb, y, lw), lnw, lnb, eps))
+    logits = torch.addmm(w.prior_out[1], y, w.prior_out[0]).reshape(R, G, C)
+    if u is None:
+        index = logits.argmax(-1)
+    else:
+        probs = torch.softmax(logits, dim=-1)
+        if spec.unimix > 0.0:
+            probs = (1.0 - spec.unimix) * probs + spec.unimix / C
+        index = (probs.cumsum(-1) < u).sum(-1).clamp(max=C - 1)
+    gathered = F.embedding_bag(index + w.offsets, w.table, mode="sum")  # (R, hidden + heads)
+    if spec.head_layers > 0:
+        k, off = spec.head_hidden, spec.hidden
+        outs = []
+        for i in range(3):
+            yi = torch.addmm(gathered[:, off + i * k : off + (i + 1) * k], h, w.heads_w[i])
+            yi = F.silu(_ln(yi, *w.heads_ln[i], spec.eps_heads))
+            for lw, lb, lnw, lnb, eps in w.head_rest[i]:
+                yi = F.silu(_ln(torch.addmm(lb, yi, lw), lnw, lnb, eps))
+            outs.append(torch.addmm(w.head_out[i][1], yi, w.head_out[i][0]))
+        r_logits, c_logits, cont_logit = outs
+    else:
+        bins = w.reward_values.shape[0]
+        first = torch.addmm(gathered[:, spec.hidden :], h, w.heads_w[0])
+        r_logits, c_logits, cont_logit = first.split([bins, bins, 1], dim=-1)
+    reward = torch.softmax(r_logits, dim=-1) @ w.reward_values
+    cost = torch.softmax(c_logits - w.cost_shift, dim=-1) @ w.cost_values
+    cont = torch.sigmoid(cont_logit.squeeze(-1))
+    return ImagStep(h, index, gathered[:, : spec.hidden], reward, cost, cont)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_step() -> Callable[..., ImagStep]:
+    return torch.compile(fused_step, dynamic=False)  # type: ignore[return-value]
+
+
+def _rule_on_decoded(rule: RuleExpert, model: RSSMWorldModel, feat: torch.Tensor) -> torch.Tensor:
+    return rule(model.decode(feat)).to(feat.dtype)
+
+
+def _actor_actions(actor: TanhGaussianActor, feat: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    mean, std = actor.params(feat)
+    return torch.tanh(mean + std * eps).clamp(-1.0, 1.0)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_experts() -> tuple[Callable[..., torch.Tensor], Callable[..., torch.Tensor]]:
+    """The closed-loop experts' per-step work, compiled for any number of rows."""
+    rule = torch.compile(_rule_on_decoded, dynamic=True)
+    actor = torch.compile(_actor_actions, dynamic=True)
+    return rule, actor  # type: ignore[return-value]
+
+
+def _block(layer: nn.Sequential, i: int) -> Block:
+    lin, norm = layer[3 * i], layer[3 * i + 1]
+    assert isinstance(lin, nn.Linear) and isinstance(norm, nn.LayerNorm)
+    w, b = lin.weight.detach().t(), lin.bias.detach()
+    return Block(w, b, norm.weight.detach(), norm.bias.detach(), float(norm.eps))
+
+
+class PackedRSSM:
+    """An :class:`RSSMWorldModel`'s planning step with its weights packed (module docstring).
+
+    Rows are ``B x N`` candidates; the latent ``z`` is carried as class indices. Call
+    :meth:`start` once, then :meth:`step` per imagined step, :meth:`features` where an expert or
+    a value needs ``[h, z]``.
+    """
+
+    def __init__(self, model: RSSMWorldModel, compiled: bool = False) -> None:
+        cfg = model.cfg
+        self.model = model
+        self.compiled = compiled
+        G, C = cfg.stoch_groups, cfg.stoch_classes
+        S = G * C
+        heads = (model.reward_head, model.cost_head, model.cont_head)
+        in_lin, in_norm = model.img_in[0], model.img_in[1]
+        assert isinstance(in_lin, nn.Linear) and isinstance(in_norm, nn.LayerNorm)
+        w_in = in_lin.weight.detach()  # (hidden, S + A): [z, a]
+        D = cfg.deter
+        if cfg.head_layers > 0:
+            first = [_block(h.body, 0) for h in heads]
+            heads_full = torch.cat([f.w for f in first], 1)  # (F, 3 k)
+            heads_b = torch.cat([f.b for f in first])
+            heads_w = tuple(f.w[:D].contiguous() for f in first)
+            heads_ln = tuple((f.ln_w, f.ln_b) for f in first)
+            rest = tuple(tuple(_block(h.body, i) for i in range(1, cfg.head_layers)) for h in heads)
+            outs = tuple((h.out.weight.detach().t(), h.out.bias.detach()) for h in heads)
+            eps_heads = first[0].eps
+            if any(f.eps != eps_heads for f in first):
+                raise ValueError("PackedRSSM: the heads' LayerNorms must share one eps")
+        else:
+            heads_full = torch.cat([h.out.weight.detach().t() for h in heads], 1)
+            heads_b = torch.cat([h.out.bias.detach() for h in heads])
+            heads_w = (heads_full[:D].contiguous(),)
+            heads_ln, rest, outs, eps_heads = (), ((), (), ()), (), 1e-5
+        bias = torch.cat([in_lin.bias.detach(), heads_b])
+        gru_norm = model.gru.norm
+        shift = model._cost_shift
+        self.weights = StepWeights(
+            in_w_action=w_in[:, S:].t().contiguous(),
+            in_ln=(in_norm.weight.detach(), in_norm.bias.detach()),
+            gru_w=model.gru.linear.weight.detach().t(),
+            gru_ln=(gru_norm.weight.detach(), gru_norm.bias.detach()),
+            prior_body=tuple(_block(model.prior_net.body, i) for i in range(len(model.prior_net.body) // 3)),
+            prior_out=(model.prior_net.out.weight.detach().t(), model.prior_net.out.bias.detach()),
+            table=torch.cat([w_in[:, :S].t(), heads_full[D:]], 1) + bias / G,
+            offsets=torch.arange(G, device=w_in.device) * C,
+            heads_w=heads_w,
+            heads_ln=heads_ln,
+            head_rest=rest,
+            head_out=outs,
+            reward_values=model.reward_bins.values,
+            cost_values=model.cost_bins.values,
+            cost_shift=torch.zeros_like(model.cost_bins.values) if shift is None else shift,
+        )
+        self.spec = StepSpec(
+            groups=G,
+            classes=C,
+            hidden=cfg.hidden,
+            deter=D,
+            head_hidden=cfg.head_hidden,
+            head_layers=cfg.head_layers,
+            unimix=float(cfg.unimix),
+            eps_in=float(in_norm.eps),
+            eps_gru=float(gru_norm.eps),
+            eps_heads=float(eps_heads),
+            sample=True,
+        )
+
+    def start(self, state: State, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(deter, index, z_in)`` for ``state (B, ...)`` repeated ``n`` times per entry (B n rows)."""
+        deter = state["deter"].repeat_interleave(n, 0)
+        index = state["stoch"].argmax(-1).repeat_interleave(n, 0)
+        return deter, index, self.z_in(index)
+
+    def z_in(self, index: torch.Tensor) -> torch.Tensor:
+        """``z``'s contribution to the input layer, from its class indices (R, G)."""
+        return F.embedding_bag(
+            index + self.weights.offsets, self.weights.table[:, : self.spec.hidden], mode="sum"
+        )
+
+    def draw(self, rows: int, generator: torch.Generator | None, sample: bool) -> torch.Tensor | None:
+        """The uniform numbers :meth:`RSSMWorldModel.img_step` draws for ``rows`` rows (or None)."""
+        if not sample:
+            return None
+        dt = self.weights.table.dtype
+        dev = self.weights.table.device
+        return torch.rand((rows, self.spec.groups, 1), generator=generator, device=dev, dtype=dt)
+
+    def step(
+        self,
+        deter: torch.Tensor,
+        z_in: torch.Tensor,
+        action: torch.Tensor,
+        generator: torch.Generator | None,
+        sample: bool = True,
+    ) -> ImagStep:
+        u = self.draw(deter.shape[0], generator, sample)
+        if not self.compiled:
+            return fused_step(self.weights, self.spec, deter, z_in, action, u)
+        # one memory layout per row count: a compiled graph is specialised on its inputs' strides
+        return _compiled_step()(self.weights, self.spec, deter, z_in.contiguous(), action.contiguous(), u)
+
+    def features(self, deter: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``[h, one_hot(z)]`` (R, F), as :meth:`RSSMWorldModel.features`."""
+        onehot = F.one_hot(index, self.spec.classes).to(deter.dtype)
+        return torch.cat([deter, onehot.reshape(deter.shape[0], -1)], -1)
+
+    def predict(self, feat: torch.Tensor) -> Prediction:
+        return self.model.predict(feat)
+
+    def rule_on_decoded(self, rule: RuleExpert, feat: torch.Tensor) -> torch.Tensor:
+        """``g(decode(feat))`` (n, A): the rule expert on imagined states (compiled if asked)."""
+        if self.compiled and feat.shape[0] > 1:
+            return _compiled_experts()[0](rule, self.model, feat)
+        return _rule_on_decoded(rule, self.model, feat)
+
+    def actor_actions(
+        self, actor: LatentActor, feat: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """``a ~ pi_L(. | feat)`` clipped to [-1, 1], drawing what ``actor.sample`` draws."""
+        if not (self.compiled and isinstance(actor, TanhGaussianActor) and feat.shape[0] > 1):
+            return actor.sample(feat, generator=generator).clamp(-1.0, 1.0)
+        shape = (feat.shape[0], actor.cfg.action_dim)
+        eps = torch.randn(shape, generator=generator, device=feat.device, dtype=feat.dtype)
+        return _compiled_experts()[1](actor, feat, eps)
+
+
+def packed(dynamics: object, compiled: bool = False) -> PackedRSSM | None:
+    """A :class:`PackedRSSM` of ``dynamics`` if it is an :class:`RSSMWorldModel`, else None."""
+    if isinstance(dynamics, RSSMWorldModel):
+        return PackedRSSM(dynamics, compiled=compiled)
+    return None
