@@ -7,6 +7,17 @@ os.environ.setdefault("PYTHONHASHSEED", "0")
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test (the test machine is shared: more only oversubscribe it)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def ray_local():
     """A local Ray runtime of its own for one test module."""

@@ -26,12 +26,7 @@ from wmrmoe_ray.core.router import gate_loss
 LAMBDA = 0.7
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # -- the reference -----------------------------------------------------------------------------

@@ -15,12 +15,7 @@ CFG = ExpertConfig(hidden=16, layers=1, critic_hidden=16, critic_layers=1, horiz
 B = 6
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def setup(cfg=CFG, seed=0):

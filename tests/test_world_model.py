@@ -21,13 +21,7 @@ WEIGHTS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The test machine is shared: more threads only oversubscribe it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_batch(b=B, t=T, seed=0):

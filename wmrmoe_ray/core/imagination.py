@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from wmrmoe_ray.core.protocols import LatentActor, Prediction, State
+from wmrmoe_ray.core.protocols import LatentActor, State
 from wmrmoe_ray.core.rule_expert import RuleExpert
 from wmrmoe_ray.core.sac_lag import TanhGaussianActor
 from wmrmoe_ray.core.world_model import RSSMWorldModel
@@ -78,14 +78,12 @@ class StepSpec(NamedTuple):
     groups: int
     classes: int
     hidden: int
-    deter: int
     head_hidden: int
     head_layers: int
     unimix: float
     eps_in: float
     eps_gru: float
     eps_heads: float
-    sample: bool
 
 
 class ImagStep(NamedTuple):
@@ -247,14 +245,12 @@ class PackedRSSM:
             groups=G,
             classes=C,
             hidden=cfg.hidden,
-            deter=D,
             head_hidden=cfg.head_hidden,
             head_layers=cfg.head_layers,
             unimix=float(cfg.unimix),
             eps_in=float(in_norm.eps),
             eps_gru=float(gru_norm.eps),
             eps_heads=float(eps_heads),
-            sample=True,
         )
 
     def start(self, state: State, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -295,9 +291,6 @@ class PackedRSSM:
         """``[h, one_hot(z)]`` (R, F), as :meth:`RSSMWorldModel.features`."""
         onehot = F.one_hot(index, self.spec.classes).to(deter.dtype)
         return torch.cat([deter, onehot.reshape(deter.shape[0], -1)], -1)
-
-    def predict(self, feat: torch.Tensor) -> Prediction:
-        return self.model.predict(feat)
 
     def rule_on_decoded(self, rule: RuleExpert, feat: torch.Tensor) -> torch.Tensor:
         """``g(decode(feat))`` (n, A): the rule expert on imagined states (compiled if asked)."""

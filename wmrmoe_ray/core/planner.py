@@ -377,11 +377,7 @@ def _rollout(
     (:mod:`wmrmoe_ray.core.imagination`) or None (the protocol's ``img_step``, ``predict``).
     """
     B, N, H, A = open_actions.shape
-    R = B * N
-    seq = open_actions.reshape(R, H, A)
-    if kernel is None:
-        s = expand_state(state, N)
-        feat = dynamics.features(s)
+    seq = open_actions.reshape(B * N, H, A)
     rl_idx = rule_idx = None
     rule_mean = torch.empty(0)
     if expert is not None:
@@ -396,18 +392,17 @@ def _rollout(
                 rule_mean = rule.first_mean(obs).index_select(0, rule_idx // N)
             else:
                 rule_idx = None
+    loop = _ClosedLoop(rl_idx, rule_idx, rule_mean, actor, rule, rule_noise)
     if kernel is not None:
         taken, ret, cost, alive, last = _packed_steps(
-            kernel, state, seq, cfg, generator, rl_idx, rule_idx, rule_mean,
-            actor, rule, rule_noise, prev_action, N,
-        )  # fmt: skip
+            kernel, state, seq, cfg, generator, loop, prev_action, N
+        )
         if cfg.speed_value_steps > 0 or (cfg.terminal_value and critic is not None):
             feat = kernel.features(*last)
     else:
         taken, ret, cost, alive, feat = _reference_steps(
-            dynamics, s, feat, seq, cfg, generator, rl_idx, rule_idx, rule_mean,
-            actor, rule, rule_noise, prev_action, N,
-        )  # fmt: skip
+            dynamics, state, seq, cfg, generator, loop, prev_action, N
+        )
     if cfg.speed_value_steps > 0:
         gate = alive
         if cfg.speed_value_cost > 0.0:  # no speed value for a plan predicted to cost speed_value_cost
@@ -419,25 +414,34 @@ def _rollout(
     return taken.reshape(B, N, H, A), ret.reshape(B, N), cost.reshape(B, N)
 
 
+class _ClosedLoop(NamedTuple):
+    """The first iteration's closed-loop candidates: rows acting from the actor or the rule expert."""
+
+    rl_idx: torch.Tensor | None  # rows of the RL expert (None: none)
+    rule_idx: torch.Tensor | None  # rows of the rule expert (None: none)
+    rule_mean: torch.Tensor  # (n_rule, A) the rule expert's mean at the current step
+    actor: LatentActor | None
+    rule: RuleProposals | None
+    rule_noise: torch.Tensor | None  # (B N, H, A) the rule expert's noise
+
+
 def _reference_steps(
     dynamics: LatentDynamics,
-    s: State,
-    feat: torch.Tensor,
+    state: State,
     seq: torch.Tensor,
     cfg: PlannerConfig,
     generator: torch.Generator,
-    rl_idx: torch.Tensor | None,
-    rule_idx: torch.Tensor | None,
-    rule_mean: torch.Tensor,
-    actor: LatentActor | None,
-    rule: RuleProposals | None,
-    rule_noise: torch.Tensor | None,
+    loop: _ClosedLoop,
     prev_action: torch.Tensor | None,
     N: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """H steps through the ``LatentDynamics`` protocol: ``(taken, R, C, alive_H, feat_H)``."""
+    """H steps through the ``LatentDynamics`` protocol from ``state`` (B, ...) with N rows per
+    entry: ``(taken, R, C, alive_H, feat_H)``."""
     R, H, A = seq.shape
     dev, dt = seq.device, seq.dtype
+    rl_idx, rule_idx, rule_mean, actor, rule, rule_noise = loop
+    s = expand_state(state, N)
+    feat = dynamics.features(s)
     alive = torch.ones(R, device=dev, dtype=dt)
     ret = torch.zeros_like(alive)
     cost = torch.zeros_like(alive)
@@ -445,8 +449,11 @@ def _reference_steps(
     comfort = cfg.comfort_weight > 0.0
     if comfort:
         w_comf = torch.tensor(cfg.comfort_action_weights, device=dev, dtype=dt)
-        last = torch.zeros(R, A, device=dev, dtype=dt) if prev_action is None else prev_action.to(dev, dt)
-        last = last.repeat_interleave(N, 0) if prev_action is not None else last
+        last = (
+            torch.zeros(R, A, device=dev, dtype=dt)
+            if prev_action is None
+            else prev_action.to(dev, dt).repeat_interleave(N, 0)
+        )
     for k in range(H):
         a = seq[:, k]
         if rl_idx is not None:
@@ -477,12 +484,7 @@ def _packed_steps(
     seq: torch.Tensor,
     cfg: PlannerConfig,
     generator: torch.Generator,
-    rl_idx: torch.Tensor | None,
-    rule_idx: torch.Tensor | None,
-    rule_mean: torch.Tensor,
-    actor: LatentActor | None,
-    rule: RuleProposals | None,
-    rule_noise: torch.Tensor | None,
+    loop: _ClosedLoop,
     prev_action: torch.Tensor | None,
     N: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
@@ -492,6 +494,7 @@ def _packed_steps(
     The same sums as :func:`_reference_steps` (``alive_k = prod_{j<k} cont_j``), in another order.
     """
     R, H, A = seq.shape
+    rl_idx, rule_idx, rule_mean, actor, rule, rule_noise = loop
     deter, index, z_in = kernel.start(state, N)
 
     def feat_of(rows: torch.Tensor) -> torch.Tensor:
