@@ -180,26 +180,6 @@ def test_no_feasible_candidate_takes_the_lowest_cost_fallback_and_traces_it():
     assert bool((loose.action[:, 0] > 0.7).all()), loose.action
 
 
-def test_rule_shield_executes_the_rule_action_only_when_the_plan_is_infeasible():
-    # nothing is feasible: with infeasible_action="rule" the executed action is g(o_t), traced
-    dyn = PointDynamics(lambda p, a: a[..., 0], cost_fn=lambda p, a: 1.0 + a[..., 0] ** 2)
-    obs = torch.stack([torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=y)).float() for y in (0.0, 4.0)])
-    rule = RuleExpert()
-    shield = _plan(dyn, _cfg(cost_budget=0.5, infeasible_action="rule"), batch=2, obs=obs, rule=rule)
-    assert bool(shield.trace.shielded.all()) and not bool(shield.trace.plan_feasible.any())
-    assert torch.allclose(shield.action, rule(obs).float().clamp(-1, 1))
-    plain = _plan(dyn, _cfg(cost_budget=0.5), batch=2, obs=obs, rule=rule)
-    assert not bool(plain.trace.shielded.any())
-    assert torch.equal(plain.action, plain.trace.plan[:, 0])  # the lowest-cost plan's action
-    assert not torch.allclose(plain.action, shield.action, atol=0.05)
-    # a budget everything meets: the shield never acts, the plan's first action is executed
-    loose = _plan(dyn, _cfg(cost_budget=100.0, infeasible_action="rule"), batch=2, obs=obs, rule=rule)
-    assert not bool(loose.trace.shielded.any())
-    assert torch.equal(loose.action, loose.trace.plan[:, 0])
-    with pytest.raises(ValueError, match="infeasible_action='rule' needs the rule expert"):
-        _plan(dyn, _cfg(infeasible_action="rule"), batch=2, obs=obs)
-
-
 def test_comfort_term_is_the_known_action_change_penalty_and_smooths_the_plan():
     # zero model reward: R is exactly -w * sum_k gamma^k (w_a |da_k| + w_s |ds_k|), a_{-1} = prev
     dyn = PointDynamics(lambda p, a: torch.zeros_like(a[..., 0]))
@@ -216,36 +196,6 @@ def test_comfort_term_is_the_known_action_change_penalty_and_smooths_the_plan():
     far = _plan(PointDynamics(_target(a_star)), _cfg(iterations=8), prev_action=prev)
     near = _plan(PointDynamics(_target(a_star)), _cfg(iterations=8, comfort_weight=1.0), prev_action=prev)
     assert float((near.action - prev).abs().sum()) < float((far.action - prev).abs().sum()) - 0.1
-
-
-def test_action_smoothing_holds_the_plan_action_toward_the_previous_one_but_not_the_shield():
-    dyn = PointDynamics(_target([0.3, -0.5]))
-    prev = torch.tensor([[0.9, 0.4], [-0.2, 0.0]])
-    raw = _plan(dyn, _cfg(), batch=2, prev_action=prev)
-    held = _plan(dyn, _cfg(action_smoothing=(0.6, 0.6)), batch=2, prev_action=prev)
-    assert torch.equal(raw.trace.plan, held.trace.plan)  # the plan is the same, only its execution
-    assert torch.allclose(held.action, prev + 0.4 * (raw.action - prev), atol=1e-6)
-    steer = _plan(dyn, _cfg(action_smoothing=(0.0, 0.8)), batch=2, prev_action=prev)
-    assert torch.allclose(steer.action[:, 0], raw.action[:, 0])
-    assert torch.allclose(steer.action[:, 1], prev[:, 1] + 0.2 * (raw.action[:, 1] - prev[:, 1]), atol=1e-6)
-    # the rule shield's action is executed as the rule expert gives it
-    costly = PointDynamics(lambda p, a: a[..., 0], cost_fn=lambda p, a: 1.0 + a[..., 0] ** 2)
-    obs = torch.stack([torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=y)).float() for y in (0.0, 4.0)])
-    rule = RuleExpert()
-    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6))
-    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
-    assert torch.allclose(shield.action, rule(obs).float().clamp(-1, 1))
-    # ... unless shield_hold asks for the same hold on the shield's action
-    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6), shield_hold=True)
-    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
-    assert bool(shield.trace.shielded.all())
-    assert torch.allclose(shield.action, prev + 0.4 * (rule(obs).float().clamp(-1, 1) - prev), atol=1e-6)
-    # ... or, with shield_hold_steer, on its steering only: its braking acts at once
-    cfg = _cfg(cost_budget=0.5, infeasible_action="rule", action_smoothing=(0.6, 0.6), shield_hold_steer=True)
-    shield = _plan(costly, cfg, batch=2, obs=obs, rule=rule, prev_action=prev)
-    safe = rule(obs).float().clamp(-1, 1)
-    assert bool(shield.trace.shielded.all()) and torch.allclose(shield.action[:, 0], safe[:, 0])
-    assert torch.allclose(shield.action[:, 1], prev[:, 1] + 0.4 * (safe[:, 1] - prev[:, 1]), atol=1e-6)
 
 
 class SpeedDynamics(PointDynamics):
@@ -290,149 +240,11 @@ def test_speed_value_makes_a_reward_blind_planner_accelerate():
     assert float(off.trace.plan[..., 0].mean()) < 0.3
 
 
-def test_shield_brake_lets_the_rule_expert_act_when_it_brakes_hard_on_the_real_observation():
-    # every plan is feasible (no cost); the rule expert brakes hard behind a close, slower leader
-    dyn = PointDynamics(lambda p, a: a[..., 0])
-    rule = RuleExpert()
-    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
-    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
-    obs = torch.stack([close, free])
-    brake = rule(obs).float().clamp(-1, 1)
-    assert float(brake[0, 0]) < -0.6 < float(brake[1, 0])
-    cfg = _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6)
-    res = _plan(dyn, cfg, batch=2, obs=obs, rule=rule)
-    assert res.trace.shielded.tolist() == [True, False] and bool(res.trace.plan_feasible.all())
-    assert torch.allclose(res.action[0], brake[0])
-    assert torch.equal(res.action[1], res.trace.plan[1, 0])
-    plain = _plan(dyn, _cfg(infeasible_action="rule", cost_budget=1.0), batch=2, obs=obs, rule=rule)
-    assert not bool(plain.trace.shielded.any())
-
-
-def test_shield_dwell_keeps_the_shield_on_for_n_steps_after_its_last_trigger():
-    # env 0 triggers the brake shield on the first decision only, env 1 never
-    dyn = PointDynamics(lambda p, a: a[..., 0])
-    rule = RuleExpert()
-    close = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])).float()
-    free = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0)).float()
-    cfg = _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
-    res = _plan(dyn, cfg, batch=2, obs=torch.stack([close, free]), rule=rule)
-    assert res.trace.shielded.tolist() == [True, False] and res.trace.shield_left.tolist() == [2, 0]
-    left, shielded = res.trace.shield_left, []
-    both_free = torch.stack([free, free])
-    for _ in range(3):  # no trigger any more: on for two more steps, then the plan again
-        res = _plan(dyn, cfg, batch=2, obs=both_free, rule=rule, shield_left=left)
-        left = res.trace.shield_left
-        shielded.append(res.trace.shielded.tolist())
-        if res.trace.shielded[0]:
-            assert torch.allclose(res.action[0], rule(both_free)[0].float().clamp(-1, 1))
-        else:
-            assert torch.equal(res.action[0], res.trace.plan[0, 0])
-    assert shielded == [[True, False], [True, False], [False, False]]
-    # a new trigger restarts the count; without dwell nothing is carried
-    again = _plan(
-        dyn, cfg, batch=2, obs=torch.stack([close, free]), rule=rule, shield_left=torch.tensor([1, 0])
-    )
-    assert again.trace.shield_left.tolist() == [2, 0]
-    plain = _plan(
-        dyn,
-        _cfg(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6),
-        batch=2,
-        obs=both_free,
-        rule=rule,
-        shield_left=torch.tensor([5, 5]),
-    )
-    assert not bool(plain.trace.shielded.any()) and plain.trace.shield_left.tolist() == [0, 0]
-
-
-def _ego_obs(*neighbours):
-    return torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=list(neighbours))).float()[None]
-
-
-_SHIELD_BASE = dict(infeasible_action="rule", cost_budget=1.0, shield_brake=0.6, shield_dwell=2)
-
-
-def _shield_steps(cfg, sequence, on_step=None):
-    """Plan along a sequence of (1, D) observations with the dwell carried; shielded per step.
-    The plan's reward is its acceleration (it accelerates hard), no cost: only the shield brakes."""
-    dyn, rule = PointDynamics(lambda p, a: a[..., 0]), RuleExpert()
-    left, out = None, []
-    for o in sequence:
-        res = _plan(dyn, cfg, obs=o, rule=rule, shield_left=left)
-        left = res.trace.shield_left
-        out.append(bool(res.trace.shielded[0]))
-        if out[-1]:
-            assert torch.allclose(res.action[0], rule(o)[0].float().clamp(-1, 1))
-        elif on_step is not None:
-            on_step(res, rule(o)[0].float().clamp(-1, 1))
-    return out
-
-
-def test_shield_release_brake_keeps_the_shield_on_while_the_rule_expert_still_brakes():
-    # a hard brake triggers the shield; then a leader far enough for mild braking (-0.31 > -0.6)
-    close, mild, free = _ego_obs((12.0, 0.0, -10.0)), _ego_obs((50.0, 0.0, -1.0)), _ego_obs()
-    rule = RuleExpert()
-    assert -0.6 < float(rule(mild)[0, 0]) < -0.2 < 0.0 < float(rule(free)[0, 0])
-    sequence = [close] + [mild] * 4 + [free] * 3
-    held = _shield_steps(_cfg(**_SHIELD_BASE, shield_release_brake=0.2), sequence)
-    assert held == [True] * 5 + [True, True, False]  # on through the mild braking, then 2 dwell steps
-    assert _shield_steps(_cfg(**_SHIELD_BASE), sequence) == [True, True, True] + [False] * 5
-    # without dwell the release does nothing (switching the dwell off switches it off too)
-    no_dwell = dict(_SHIELD_BASE, shield_dwell=0, shield_release_brake=0.2)
-    assert _shield_steps(_cfg(**no_dwell), sequence) == [True] + [False] * 7
-    # the release only holds a shield that is on: mild braking alone never starts it
-    assert _shield_steps(_cfg(**_SHIELD_BASE, shield_release_brake=0.2), [mild] * 3) == [False] * 3
-
-
-def test_shield_release_switch_hands_back_to_the_plan_only_where_the_switch_is_cheap():
-    # the plan accelerates hard; the shield's free-road action is +0.31, so a hand-back jolts
-    close, free = _ego_obs((12.0, 0.0, -10.0)), _ego_obs()
-
-    def jolts(res, shield_action):  # handed back: the plan's first action, far from the shield's
-        assert float((res.action[0] - shield_action).abs() @ torch.tensor([0.2, 1.0])) > 0.05
-
-    sequence = [close] + [free] * 5
-    for threshold, expected in [(0.05, [True] * 6), (10.0, [True, True, True, False, False, False])]:
-        out = _shield_steps(_cfg(**_SHIELD_BASE, shield_release_switch=threshold), sequence, jolts)
-        assert out == expected, (threshold, out)
-
-
-def test_accel_envelope_caps_the_plans_acceleration_at_the_rule_experts_plus_the_margin():
-    # the plan accelerates hard (its reward is its acceleration, no cost); behind a leader the rule
-    # expert brakes mildly (-0.31), on a free road it accelerates (+0.31)
-    dyn, rule = PointDynamics(lambda p, a: a[..., 0]), RuleExpert()
-    mild, free = _ego_obs((50.0, 0.0, -1.0)), _ego_obs()
-    obs = torch.cat([mild, free])
-    safe = rule(obs).float().clamp(-1, 1)
-    base = dict(infeasible_action="rule", cost_budget=1.0)
-    plain = _plan(dyn, _cfg(**base), batch=2, obs=obs, rule=rule)
-    assert not bool(plain.trace.shielded.any()) and bool((plain.action[:, 0] > safe[:, 0] + 0.3).all())
-    res = _plan(dyn, _cfg(**base, accel_envelope=0.3), batch=2, obs=obs, rule=rule)
-    assert not bool(res.trace.shielded.any())
-    assert torch.allclose(res.action[:, 0], safe[:, 0] + 0.3)  # capped, not shielded
-    assert torch.equal(res.action[:, 1], plain.action[:, 1])  # steering untouched
-    assert torch.equal(res.trace.plan, plain.trace.plan)  # the plan itself is the same
-    # a plan below the cap keeps its own acceleration
-    slow = PointDynamics(lambda p, a: -a[..., 0])
-    low = _plan(slow, _cfg(**base, accel_envelope=0.3), batch=2, obs=obs, rule=rule)
-    assert torch.equal(low.action, _plan(slow, _cfg(**base), batch=2, obs=obs, rule=rule).action)
-
-
 @pytest.mark.parametrize(
     "bad, match",
     [
-        (dict(infeasible_action="brake"), "infeasible_action"),
-        (dict(accel_envelope=-0.1), "accel_envelope"),
-        (dict(accel_envelope=0.3), "infeasible_action='rule'"),
         (dict(comfort_weight=-1.0), "comfort_weight"),
         (dict(comfort_action_weights=(0.2,)), "comfort_action_weights"),
-        (dict(action_smoothing=(0.5, 1.0)), "action_smoothing"),
-        (dict(action_smoothing=(0.5,)), "action_smoothing"),
-        (dict(shield_budget=-1.0), "shield_budget"),
-        (dict(shield_brake=1.5), "shield_brake"),
-        (dict(shield_dwell=-1), "shield_dwell"),
-        (dict(shield_release_brake=1.5), "shield_release_brake"),
-        (dict(shield_release_brake=-0.1), "shield_release_brake"),
-        (dict(shield_release_switch=-0.1), "shield_release_switch"),
         (dict(speed_value_steps=-1), "speed_value_steps"),
         (dict(speed_value_cost=-0.1), "speed_value_cost"),
         (dict(speed_value_range=(30.0, 10.0)), "speed_value_range"),
@@ -442,7 +254,7 @@ def test_accel_envelope_caps_the_plans_acceleration_at_the_rule_experts_plus_the
         (dict(noise_correlation=-0.1), "noise_correlation"),
     ],
 )
-def test_shield_and_comfort_settings_are_validated(bad, match):
+def test_return_term_settings_are_validated(bad, match):
     from wmrmoe_ray.core.strict_config import ConfigError
 
     with pytest.raises(ConfigError, match=match):

@@ -4,7 +4,7 @@
 ``predict``) as the planner always did; ``"fused"`` and ``"compiled"`` run the RSSM's packed step
 (core/imagination.py). For fixed seeds, weights and inputs the plans, traces and executed actions
 must agree to float32 rounding, over several decisions (the memory expert carries each into the
-next), with every expert, the comfort term, the speed value and the shield on.
+next), with every expert, and with the comfort term and the speed value on and off.
 """
 
 import dataclasses
@@ -111,7 +111,21 @@ def test_packed_step_equals_img_step_and_predict():
 @pytest.mark.parametrize(
     ("preset", "overrides", "batch"),
     [
-        ("cpu", {}, 2),  # the cpu preset as it is: comfort, speed value, shield, top component
+        ("cpu", {}, 2),  # the cpu preset as it is
+        (  # with the known return terms, correlated noise and the top component on
+            "cpu",
+            {
+                "planner": {
+                    "comfort_weight": 2.0,
+                    "speed_value_steps": 5,
+                    "noise_correlation": 0.9,
+                    "execute": "top_component",
+                    "candidates": 128,
+                    "horizon": 10,
+                }
+            },
+            2,
+        ),
         ("debug", {}, 3),
         ("debug", {"world_model": {"head_layers": 0}, "planner": {"imagine_sample": False}}, 2),
         ("debug", {"world_model": {"head_layers": 2, "unimix": 0.0}, "expert": {"horizon": 3}}, 2),
@@ -122,8 +136,6 @@ def test_packed_step_equals_img_step_and_predict():
                 **SMALL,
                 "planner": {
                     **SMALL["planner"],
-                    "infeasible_action": "lowest_cost",
-                    "accel_envelope": 0.0,
                     "comfort_weight": 0.0,
                     "speed_value_steps": 0,
                     "execute": "best_plan",

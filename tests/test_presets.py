@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
@@ -33,6 +32,43 @@ def test_presets_differ_where_they_should():
     assert debug.planner.candidates < cpu.planner.candidates < paper.planner.candidates
     assert paper.planner.horizon == 15 and paper.planner.candidates >= 1000
     assert debug.world_model.deter < cpu.world_model.deter < paper.world_model.deter
+
+
+# what may differ between the cpu and the paper preset: sizes and the training schedule only
+SIZE_KEYS = {
+    "world_model": {
+        "deter",
+        "stoch_groups",
+        "stoch_classes",
+        "hidden",
+        "layers",
+        "head_hidden",
+        "head_layers",
+        "batch_size",
+        "seq_len",
+    },
+    "expert": {"hidden", "critic_hidden", "layers", "critic_layers"},
+    "planner": {"candidates", "iterations", "elites"},
+    "router": {"hidden"},
+    "training": {
+        "prefill_steps",
+        "planner_start_steps",
+        "router_start_steps",
+        "imagine_starts",
+        "replay_capacity",
+    },
+}
+
+
+def test_the_cpu_preset_is_the_paper_preset_at_other_sizes():
+    cpu, paper = (MethodConfig.from_preset(n).to_dict() for n in ("cpu", "paper"))
+    differ = {(sec, k) for sec in cpu for k in cpu[sec] if cpu[sec][k] != paper[sec][k]}
+    assert differ, "the presets are the same"
+    assert {(s, k) for s, k in differ if k not in SIZE_KEYS.get(s, set())} == set()
+    # the scale the cpu preset must keep (the paper's method: H 15, N >= 512, I >= 2, M 4)
+    pc = MethodConfig.from_preset("cpu").planner
+    assert pc.horizon == 15 and pc.candidates >= 512 and pc.iterations >= 2 and pc.components == 4
+    assert pc.execute == "best_plan" and pc.comfort_weight == 0.0 and pc.speed_value_steps == 0
 
 
 @pytest.mark.parametrize("components", [2, 1])
@@ -152,47 +188,3 @@ def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):
             train_bench.main(argv)
         assert exc.value.code == 2
         assert match in capsys.readouterr().err
-
-
-def test_the_agent_carries_the_shield_dwell_across_steps_and_resets_it_with_the_episode():
-    from wmrmoe_ray.core.agent import Agent
-    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
-
-    from .conftest import make_obs
-
-    # only the brake trigger can act (d_H too high for the cost trigger): env 0 has a close, slower
-    # leader (the rule expert brakes hard), env 1 a free road
-    cfg = MethodConfig.from_preset(
-        "debug",
-        {
-            "planner": {
-                "infeasible_action": "rule",
-                "cost_budget": 1e9,
-                "shield_brake": 0.6,
-                "shield_dwell": 3,
-            }
-        },
-    )
-    torch.manual_seed(0)
-    agent = Agent(build_parts(cfg), cfg)
-    close = make_obs(DEFAULT_LAYOUT, ego_y=4.0, neighbours=[(12.0, 0.0, -10.0)])
-    free = make_obs(DEFAULT_LAYOUT, ego_y=4.0)
-    gen = torch.Generator().manual_seed(0)
-
-    def step(state, obs, first):
-        obs = torch.tensor(np.stack(obs)).float()
-        return agent.step(state, obs, torch.tensor(first), lagrange_lambda=0.0, generator=gen)
-
-    state = agent.initial_state(2)
-    assert state["shield_left"].tolist() == [0.0, 0.0]
-    _, state, trace = step(state, [close, free], [1.0, 1.0])
-    assert trace["shielded"].tolist() == [1.0, 0.0] and state["shield_left"].tolist() == [3.0, 0.0]
-    for left in (2.0, 1.0, 0.0):  # free road for both: env 0 stays shielded three more steps
-        _, state, trace = step(state, [free, free], [0.0, 0.0])
-        assert trace["shielded"].tolist() == [1.0, 0.0] and state["shield_left"].tolist() == [left, 0.0]
-    _, state, trace = step(state, [free, free], [0.0, 0.0])
-    assert trace["shielded"].tolist() == [0.0, 0.0]
-    # an episode start clears what was carried over
-    state["shield_left"] = torch.tensor([2.0, 2.0])
-    _, _, trace = step(state, [free, free], [1.0, 0.0])
-    assert trace["shielded"].tolist() == [0.0, 1.0]

@@ -6,8 +6,8 @@ from wmrmoe_ray.offline.shield_audit import GROUPS, audit, main, render
 
 from .conftest import write_debug_checkpoint
 
-# the debug preset does not shield: switch it on as a user would with --policy-option
-SHIELD = {"planner": {"infeasible_action": "rule", "shield_brake": 0.3, "shield_dwell": 2}}
+# no preset has the rule safety layer: switch it on as a user would with --policy-option
+SHIELD = {"safety": {"layer": "rule", "brake": 0.3, "dwell": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_bad_input_is_named(checkpoint, tmp_path, capsys):
         main(["--policy", str(tmp_path)])
     assert "no wmrmoe_policy.pt" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["--policy", str(checkpoint), "--policy-option", "planner.accel_envelope"])
+        main(["--policy", str(checkpoint), "--policy-option", "safety.accel_envelope"])
     assert "KEY=VALUE" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--policy", str(checkpoint), "--policy-option", "planner.no_such_setting=1"])

@@ -142,6 +142,14 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
         "planner.horizon=15 or rule.kp_lateral=1.0 for a checkpoint: planner and rule-expert settings "
         "may differ from training's)",
     )
+    p.add_argument(
+        "--safety-layer",
+        choices=("off", "rule"),
+        default=None,
+        help="checkpoints only: 'rule' runs the opt-in rule safety layer around the planner's action "
+        "(not the method; its records are labelled +rule-safety-layer), 'off' the method alone "
+        "(default: as the checkpoint was trained; every preset trains without it)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
@@ -181,6 +189,13 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
     try:
         spec = policies.resolve(args.policy)
         options = parse_assignments(args.policy_option, "--policy-option")
+        if args.safety_layer is not None:
+            if spec.name != "checkpoint":
+                raise UsageError(
+                    f"--safety-layer applies to trained checkpoints; --policy {args.policy!r} is not one "
+                    "(drop --safety-layer)."
+                )
+            options = deep_merge(options, {"safety": {"layer": args.safety_layer}})
         if options:
             spec = type(spec)(name=spec.name, path=spec.path, options=options)
         spec.build(configs[0])  # a bad policy option or checkpoint fails here, not in a worker

@@ -5,6 +5,8 @@ Writes under ``--out``:
 - ``results.parquet``: one row per training iteration (env steps, steps/s, SR, AER, AEC, lambda,
   router weights, losses), appended across ``--resume``;
 - ``checkpoint/``: the latest checkpoint (RLlib state + ``wmrmoe_policy.pt``), replaced atomically.
+- ``snapshots/<env steps>/wmrmoe_policy.pt``: the policy at the planner's start and every ``--snapshot-every``
+  env steps (what ``wmrmoe eval --policy`` takes), for curves of evaluated checkpoints.
 """
 
 from __future__ import annotations
@@ -105,7 +107,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="env config override, e.g. --env-set density=high (repeatable)",
     )
     p.add_argument("--seed", type=int, default=None, help="training seed (method training.seed)")
+    p.add_argument(
+        "--safety-layer",
+        choices=("off", "rule"),
+        default=None,
+        help="'rule': train with the opt-in rule safety layer around the planner's action (not the "
+        "method: hand rules, core/safety.py; method key safety.layer); default: the preset's (off)",
+    )
     p.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
+    p.add_argument(
+        "--snapshot-every",
+        type=int,
+        default=25_000,
+        help="env steps between policy snapshots kept under --out/snapshots/ENV_STEPS/ (one also at "
+        "the planner's start; each is a wmrmoe_policy.pt that `wmrmoe eval --policy` takes; 0: none) "
+        "(default: %(default)s)",
+    )
     p.add_argument(
         "--overlap-sampling",
         action=argparse.BooleanOptionalAction,
@@ -135,6 +152,8 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--rollout-fragment-length {args.rollout_fragment_length}: give at least 1.")
     if args.checkpoint_every < 1:
         raise UsageError(f"--checkpoint-every {args.checkpoint_every}: give at least 1.")
+    if args.snapshot_every < 0:
+        raise UsageError(f"--snapshot-every {args.snapshot_every}: give 0 (none) or more env steps.")
     if args.learner_threads < 0:
         raise UsageError(
             f"--learner-threads {args.learner_threads}: give 1 or more, or 0 for torch's default."
@@ -151,6 +170,8 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         except ValueError as exc:
             raise UsageError(f"--seed {args.seed}: {exc}") from None
         overrides = deep_merge(overrides, {"training": {"seed": args.seed}})
+    if args.safety_layer is not None:
+        overrides = deep_merge(overrides, {"safety": {"layer": args.safety_layer}})
     method = MethodConfig.from_preset(args.preset, overrides)
     env_cfg = CMDPConfig.from_dict(parse_assignments(args.env_set, "--env-set"))
     out = Path(args.out)
@@ -160,7 +181,8 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError("--resume and --overwrite contradict each other; pick one.")
         _check_checkpoint(ckpt)
         saved = json.loads((out / "config.json").read_text())
-        if saved["method"] != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
+        saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
+        if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
                 "resume with the same --preset/--set/--env-set, or start a new --out."
@@ -272,6 +294,26 @@ def save_checkpoint(algo: Any, ckpt: Path) -> None:
         shutil.rmtree(old)
 
 
+def snapshot_marks(stop: int, every: int, planner_start: int) -> list[int]:
+    """Env-step marks at which a policy snapshot is kept: every ``every`` steps and the planner's start."""
+    marks = set(range(every, stop + 1, every)) if every > 0 else set()
+    if every > 0 and 0 < planner_start < stop:
+        marks.add(planner_start)
+    return sorted(marks)
+
+
+def save_snapshot(ckpt: Path, out: Path, env_steps: int) -> Path:
+    """Copy the checkpoint's policy file to ``out/snapshots/<env_steps>/`` (atomically)."""
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE
+
+    dest = out / "snapshots" / f"{env_steps:07d}"
+    dest.mkdir(parents=True, exist_ok=True)
+    tmp = dest / (POLICY_FILE + ".tmp")
+    shutil.copyfile(ckpt / POLICY_FILE, tmp)
+    tmp.replace(dest / POLICY_FILE)
+    return dest
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from wmrmoe_ray.cluster import init_ray
     from wmrmoe_ray.eval.outputs import read_parquet_records, write_json, write_parquet
@@ -324,6 +366,13 @@ def cmd_train(args: argparse.Namespace) -> int:
             )
         _record_placement(algo, out, ray)
         last_steps, last_t = algo._env_steps, time.perf_counter()
+        marks = [
+            m
+            for m in snapshot_marks(
+                args.stop_env_steps, args.snapshot_every, method.training.planner_start_steps
+            )
+            if m > algo._env_steps
+        ]
         while algo._env_steps < args.stop_env_steps:
             result = algo.train()
             now = time.perf_counter()
@@ -333,9 +382,13 @@ def cmd_train(args: argparse.Namespace) -> int:
             rows.append(row)
             if not args.quiet:
                 print(_progress(row, args.stop_env_steps), file=sys.stderr, flush=True)
-            if algo.iteration % args.checkpoint_every == 0:
+            crossed = bool(marks) and algo._env_steps >= marks[0]
+            if algo.iteration % args.checkpoint_every == 0 or crossed:
                 save_checkpoint(algo, ckpt)
                 write_parquet(out / "results.parquet", rows)
+            if crossed:  # the first checkpoint at or after the mark
+                save_snapshot(ckpt, out, int(algo._env_steps))
+                marks = [m for m in marks if m > algo._env_steps]
         save_checkpoint(algo, ckpt)
         write_parquet(out / "results.parquet", rows)
     except KeyboardInterrupt:

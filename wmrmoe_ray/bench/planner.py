@@ -196,7 +196,6 @@ def run(
         "iterations": cfg.planner.iterations,
         "components": cfg.planner.components,
         "elites": cfg.planner.elites,
-        "infeasible_action": cfg.planner.infeasible_action,
         "execute": cfg.planner.execute,
         "feat_dim": parts.world_model.feat_dim,
     }

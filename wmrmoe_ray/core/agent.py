@@ -3,6 +3,8 @@
 One call of :meth:`Agent.step` is one control step of paper Fig. 1: the RSSM posterior absorbs the
 new observation, the router splits the candidate budget, GMM-CCEM plans in latent space, the first
 action of the best plan is executed, and the final GMM is kept as the next step's memory expert.
+Only with ``safety.layer = "rule"`` (opt-in, not the method) does the rule safety layer
+(:mod:`wmrmoe_ray.core.safety`) then reshape or replace that action.
 Both the RLlib RLModule (training, on the env runners) and the evaluation policy (single env) call
 this, so what is evaluated is exactly what was trained.
 
@@ -29,6 +31,7 @@ from wmrmoe_ray.core.experts import PlannerMemory
 from wmrmoe_ray.core.planner import plan
 from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
 from wmrmoe_ray.core.rule_expert import RuleExpert
+from wmrmoe_ray.core.safety import RuleSafetyLayer
 
 Mode = Literal["plan", "explore", "rule", "random"]
 
@@ -44,7 +47,7 @@ TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
     "router_weights": (N_EXPERTS,),
     "feasible_frac": (),
     "fallback": (),
-    "shielded": (),  # 1 where the rule expert's action replaced an infeasible plan's
+    "shielded": (),  # 1 where the rule safety layer's shield replaced the plan's action (layer on only)
     "plan_cost": (),
 }
 
@@ -63,6 +66,14 @@ class Agent:
                 parts.rule.cfg, v0=t.prefill_aggressive_v0, time_wanted=t.prefill_aggressive_headway
             ),
         )
+        # hand rules around the plan's action: only with safety.layer = "rule" (not the method)
+        self.safety = (
+            RuleSafetyLayer(
+                cfg.safety, cfg.planner.cost_budget, rule_cfg=parts.rule.cfg, layout=parts.rule.layout
+            )
+            if cfg.safety.on
+            else None
+        )
 
     # -- state ---------------------------------------------------------------------------
     def initial_state(self, batch: int) -> dict[str, torch.Tensor]:
@@ -79,7 +90,7 @@ class Agent:
             "burst_left": torch.zeros(batch, device=self.device),
             "burst_action": torch.zeros(batch, pc.action_dim, device=self.device),
             "aggressive": torch.zeros(batch, device=self.device),
-            # steps the rule shield stays on (planner.shield_dwell)
+            # steps the rule safety layer's shield stays on (safety.dwell)
             "shield_left": torch.zeros(batch, device=self.device),
         }
         state.update({f"mem_{k}": v.clone() for k, v in memory.as_dict().items()})
@@ -111,8 +122,9 @@ class Agent:
         ).reset(first)
 
         trace = {k: torch.zeros(B, *shape, device=self.device) for k, shape in TRACE_COLUMNS.items()}
-        shield_left = torch.zeros_like(state["shield_left"])  # only the planner's shield dwells
+        shield_left = torch.zeros_like(state["shield_left"])  # only the safety layer's shield dwells
         if mode == "plan":
+            prev_action = state["prev_action"] * (~first)[:, None].float()  # env: zeros at reset
             result = plan(
                 wm,
                 post,
@@ -120,16 +132,21 @@ class Agent:
                 self.cfg.planner,
                 generator=generator,
                 actor=parts.expert.actor if self.cfg.planner.use_rl_expert else None,
-                rule=parts.rule,
+                rule=parts.rule if self.cfg.planner.use_rule_expert else None,
                 router=None if self.cfg.planner.uniform_router else parts.router,
                 memory=memory,
                 lagrange_lambda=float(lagrange_lambda),
                 critic=parts.expert.values if self.cfg.planner.terminal_value else None,
-                prev_action=state["prev_action"] * (~first)[:, None].float(),  # env: zeros at reset
-                shield_left=state["shield_left"] * (~first).float(),
+                prev_action=prev_action,
             )
             action, memory, tr = result.action, result.memory, result.trace
-            shield_left = tr.shield_left.to(shield_left.dtype)
+            shielded = torch.zeros(B, device=self.device)
+            if self.safety is not None:  # the opt-in layer, after the method has chosen
+                out = self.safety(
+                    action, tr.plan_cost, prev_action, obs, state["shield_left"] * (~first).float()
+                )
+                action, shielded = out.action, out.shielded.float()
+                shield_left = out.left.to(shield_left.dtype)
             n = tr.candidate_expert.shape[1]
             trace.update(
                 planned=torch.ones(B, device=self.device),
@@ -141,7 +158,7 @@ class Agent:
                 router_weights=tr.router_weights,
                 feasible_frac=tr.feasible_count.float() / n,
                 fallback=tr.fallback.float(),
-                shielded=tr.shielded.float(),
+                shielded=shielded,
                 plan_cost=tr.plan_cost,
             )
         elif mode == "rule":

@@ -8,10 +8,12 @@ range (``strict_config``).
 Presets:
 
 - ``debug``: tiny sizes, runs end to end in seconds; for tests.
-- ``cpu``: one planning decision <= 50 ms on one CPU thread at B = 1 (measured with
-  ``wmrmoe bench planner --preset cpu --json``; figures in docs/PLANNER.md); the default of
-  ``wmrmoe train``.
+- ``cpu``: the paper's method at this machine's scale (H = 15, N = 512, I = 2, M = 4; small
+  networks); the default of ``wmrmoe train``. It differs from ``paper`` in sizes only.
 - ``paper``: the paper's scale (H = 15, thousands of candidates) for GPU machines and clusters.
+
+No preset switches the rule safety layer on (``safety.layer``, :mod:`wmrmoe_ray.core.safety`): it
+is not the method.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from wmrmoe_ray.core.planner import PlannerConfig
 from wmrmoe_ray.core.router import Router, RouterConfig
 from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
 from wmrmoe_ray.core.sac_lag import ExpertConfig, LongTermExpert
+from wmrmoe_ray.core.safety import SafetyLayerConfig, migrate_saved, moved_key_hint
 from wmrmoe_ray.core.strict_config import ConfigError, check_range, from_mapping, to_dict
 from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
 
@@ -112,11 +115,20 @@ class MethodConfig:
     router: RouterConfig = field(default_factory=RouterConfig)
     rule: RuleExpertConfig = field(default_factory=RuleExpertConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
+    # hand rules around the planner's action: not the method, off in every preset (core/safety.py)
+    safety: SafetyLayerConfig = field(default_factory=SafetyLayerConfig)
 
     def validate(self) -> None:
         for part in (self.world_model, self.expert, self.lagrange, self.planner, self.router, self.rule):
             part.validate()
         self.training.validate()
+        self.safety.validate()
+        if self.safety.on and not self.planner.use_rule_expert:
+            raise ConfigError(
+                "safety.layer='rule' runs the IDM-MOBIL expert around the plan, but "
+                "planner.use_rule_expert=false asks for the method without it (the 'w/o Rule Expert' "
+                "ablation): the two contradict; set safety.layer=off, or use_rule_expert=true."
+            )
         dims = {
             "world_model.action_dim": self.world_model.action_dim,
             "expert.action_dim": self.expert.action_dim,
@@ -142,7 +154,18 @@ class MethodConfig:
     @staticmethod
     def from_dict(data: Mapping[str, Any] | None) -> MethodConfig:
         """Strict: unknown keys and bad values raise :class:`ConfigError`."""
+        for section, body in (data or {}).items():
+            for key in body if isinstance(body, Mapping) else ():
+                hint = moved_key_hint(section, key)
+                if hint is not None:
+                    raise ConfigError(hint)
         return from_mapping(MethodConfig, data)
+
+    @staticmethod
+    def from_saved(data: Mapping[str, Any]) -> MethodConfig:
+        """A config saved by any version (checkpoints, runs): older layouts are migrated first
+        (the shield's planner keys -> the ``safety`` section, :func:`core.safety.migrate_saved`)."""
+        return MethodConfig.from_dict(migrate_saved(dict(data)))
 
     @staticmethod
     def from_preset(name: str, overrides: Mapping[str, Any] | None = None) -> MethodConfig:
@@ -224,6 +247,10 @@ PRESETS: dict[str, dict[str, Any]] = {
             "router_start_steps": 16,
         },
     },
+    # The cpu preset is the paper's method at this machine's scale: it differs from "paper" in sizes
+    # only (tests/test_presets.py compares their keys). The planner's shape is the smallest the
+    # issue "the paper's method drives by itself" accepts (H = 15, N = 512, I = 2, M = 4); the
+    # model sizes are the earlier cpu preset's (docs/PLANNER.md "Measured figures").
     "cpu": {
         "world_model": {
             "deter": 64,
@@ -235,76 +262,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "head_layers": 1,
         },
         "expert": {"hidden": 64, "critic_hidden": 64},
-        # one refit per decision (the paper's Fig. 8: "a single optimization cycle" per step; the
-        # memory expert carries the optimisation across decisions), 1 s of look-ahead
-        "planner": {
-            "horizon": 10,
-            "candidates": 128,
-            "iterations": 1,
-            "elites": 24,
-            "components": 3,
-            "em_iters": 3,
-            # the heaviest final component's mean, not the single best candidate: under a young
-            # world model the argmax over 128 noisy return estimates picks outliers
-            "execute": "top_component",
-            # d_H: a margin below the cost the young world model under-predicts before crashes
-            # (crash audit in docs/TRAINING.md: 1.48 predicted vs 8.1 realised with d_H = 1.5)
-            "cost_budget": 0.75,
-            # the rule expert acts when the chosen plan is predicted infeasible (the paper's rule
-            # "safety shield"), the planner prices the comfort cost of the change its next action
-            # makes, and the executed action is held halfway toward the previous one (docs/PLANNER.md).
-            # Eval-only variants of the previous cpu checkpoint, seed bank 1, 48 episodes each:
-            # medium SR 93.8 -> 100 %, AER 66.7 -> 72.5; low 93.8 -> 97.9 %, 127.7 -> 143.6
-            # (docs/TRAINING.md)
-            "infeasible_action": "rule",
-            # the shield acts above C = 0.4, below d_H: eval-only on the previous cpu checkpoint,
-            # seed bank 1, collisions 1 / 2 / 6 -> 1 / 0 / 2 at low / medium (100 eps) / high
-            # (48 eps); C > 0.25 shielded more and crashed more at low (3) (docs/TRAINING.md)
-            "shield_budget": 0.4,
-            # the 1 s horizon is myopic about speed: the known efficiency value of the decoded final
-            # speed held 5 more steps; the shield also acts when the rule expert brakes below
-            # -0.6 (-3 m/s^2) on the real observation (docs/TRAINING.md "Speed value")
-            "speed_value_steps": 5,
-            "shield_brake": 0.6,
-            # the shield stays on 5 steps after its last trigger: without it the executed action
-            # chattered between plan and shield on half the steps (eval-only on the stop-12
-            # checkpoint, seed bank 1, 32 eps: comfort -12.5 / -26.1 / -31.8 -> -10.0 / -15.0 / -16.7,
-            # AER minus IDM-MOBIL's paired -14.8 / -17.0 / -20.1 -> -5.8 / -7.1 / -4.1;
-            # docs/TRAINING.md "Shield dwell")
-            "shield_dwell": 5,
-            # the shield hands back to the plan only once the rule expert brakes no harder than
-            # -0.3 and the switch costs at most 0.2 of comfort: the switches carried half the comfort
-            # cost at high density (eval-only on runs/e6, seed bank 1, 32 eps: comfort -12.8 / -14.8
-            # -> -9.5 / -10.9 at medium / high, AER paired -1.4 / +1.9 / +3.5; docs/TRAINING.md
-            # "Shield release")
-            "shield_release_brake": 0.3,
-            "shield_release_switch": 0.2,
-            # AR(1) candidate noise (rho 0.9) with the comfort term priced over the whole horizon
-            # at weight 2 (white-noise candidates made that term rank their own jitter): eval-only
-            # on runs/e8, AER minus IDM-MOBIL's paired, seed bank 1 (32 eps) -4.7 / -0.3 / +2.9 ->
-            # +4.8 / +2.8 / +2.6, bank 2 (48 eps) +1.2 / -0.6 / +3.8 -> -1.7 / +0.3 / +7.0
-            # (docs/TRAINING.md "Correlated noise")
-            "noise_correlation": 0.9,
-            "comfort_weight": 2.0,
-            "comfort_steps": 0,
-            "action_smoothing": [0.5, 0.5],
-            # the plan's executed acceleration stays below the rule expert's + 0.4: it accelerated
-            # at +0.8 until the brake trigger fired (onsets: rule -0.6 against executed +0.8, 8 per
-            # medium episode); with the rule's heading look-ahead below, eval-only on runs/e10,
-            # seed bank 1, 32 eps, AER minus IDM-MOBIL's paired -4.9 / -1.1 / +2.9 -> +7.3 / +0.8 /
-            # +8.2, collisions 3 / 0 / 0 -> 0 / 0 / 0 (docs/TRAINING.md "Acceleration envelope")
-            "accel_envelope": 0.4,
-        },
+        "planner": {"horizon": 15, "candidates": 512, "iterations": 2, "elites": 64, "components": 4},
         "router": {"hidden": 32},
-        # the shield's lane keeping turns the heading back at half highway-env's gain (lane changes
-        # keep it): its saturated snap-backs carried half the steering cost. Eval-only on the
-        # stop-14 checkpoint, seed bank 1, 32 eps: comfort -12.4 / -14.8 / -17.7 -> -8.7 / -12.9 /
-        # -13.7, AER paired +2.7 / -1.5 / +9.5; the main command with it (runs/e5): comfort 2.5-3.3
-        # better, efficiency 2.6-3.9 lower (docs/TRAINING.md "Lane keeping with its own gains")
-        # the rule expert also brakes for the leader of the lane the ego's heading carries it into
-        # within 1 s: the low-density collisions of runs/e10 were plans steering at 33-35 m/s into
-        # a lane with a car 10-13 m/s slower 15-20 m ahead (docs/TRAINING.md "Acceleration envelope")
-        "rule": {"recentre_kp_heading": 2.5, "heading_lookahead": 1.0},
         # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
         # ratio; docs/WORLD_MODEL.md: about 3 000 updates give a usable cost model) and 8 000 more
         # before the planner relies on it (measured: with 250-400 updates it drove off the road).
@@ -336,5 +295,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "em_iters": 3,
         },
         "router": {"hidden": 128},
+        # the same deviation from the paper as the cpu preset (docs/TRAINING.md): cost-prioritised replay
+        "training": {"cost_replay_fraction": 0.25},
     },
 }

@@ -41,14 +41,12 @@ Decisions where the paper is silent (docs/PLANNER.md):
   added to R when ``terminal_value`` is on and a critic is passed (off by default, as in the
   paper, whose constraint is the H-step budget), and (b) the traced advantage
   ``A_raw = J(plan) - mean_n J(first-iteration candidate n)`` with ``J = R - lambda C``;
-- executing (all off by default, on in the cpu preset): ``infeasible_action="rule"`` executes the
-  rule expert's ``g(o_t)`` when the chosen plan's cost exceeds the budget (the paper's rule "safety
-  shield"); ``comfort_weight`` adds the env's known comfort term of the actions to R;
-  ``action_smoothing`` holds the executed action toward the previous one; ``shield_brake`` lets the
-  shield act when the rule expert brakes hard; ``speed_value_steps`` adds the env's known efficiency
-  reward of the decoded final speed at the horizon; ``accel_envelope`` caps the plan's executed
-  acceleration at the rule expert's plus a margin. What is executed (hold, envelope, shield, dwell,
-  release) is :func:`wmrmoe_ray.core.shield.executed_action`. ``mean_momentum`` (off everywhere:
+- executed: the first action of the chosen plan, always (``PlanResult.action``); anything that
+  overrides or reshapes it by hand rules (shield, acceleration envelope, hold) is the separate,
+  opt-in rule safety layer (:mod:`wmrmoe_ray.core.safety`), not the planner's. Off by default and
+  in every preset (hand-coded return terms, not the paper's): ``comfort_weight`` adds the env's
+  known comfort term of the actions to R; ``speed_value_steps`` adds the env's known efficiency
+  reward of the decoded final speed at the horizon. ``mean_momentum`` (off everywhere:
   measured not to help) pulls the final GMM means toward the previous decision's shifted means.
 """
 
@@ -89,7 +87,6 @@ from wmrmoe_ray.core.router import (
     summarize_memory,
 )
 from wmrmoe_ray.core.rule_expert import RuleExpert
-from wmrmoe_ray.core.shield import executed_action
 from wmrmoe_ray.core.strict_config import ConfigError, check_range
 
 VX = EGO_FEATURES.index("vx")  # the ego's longitudinal speed in the observation
@@ -132,32 +129,6 @@ class PlannerConfig:
     comfort_weight: float = 0.0
     comfort_action_weights: tuple[float, float] = (0.2, 1.0)  # (w_a, w_s): the env's reward.w_a, w_s
     comfort_steps: int = 0  # steps k < comfort_steps of the term (0: all H; 1: the executed change only)
-    # executed action when the chosen plan is infeasible (C > d_H): the plan's ("lowest_cost", the
-    # lowest-cost candidate) or the rule expert's g(o_t) on the real observation ("rule": a shield)
-    infeasible_action: Literal["lowest_cost", "rule"] = "lowest_cost"
-    shield_budget: float = 0.0  # "rule" acts when the chosen plan's C > shield_budget (0: d_H)
-    # first-order hold on the executed action (on the shield's only with shield_hold), per action dimension
-    # (acceleration, steering): a = a_prev + (1 - s) * (a_plan - a_prev)
-    action_smoothing: tuple[float, float] = (0.0, 0.0)
-    shield_brake: float = 0.0  # "rule" acts too when its own acceleration is below -shield_brake (0: off)
-    shield_hold: bool = False  # the hold applies to the shield's action too (smoother switches)
-    shield_hold_steer: bool = False  # ... to the shield's steering only (its braking acts at once)
-    # the shield stays on for this many steps after its last trigger (0: it acts only on the steps
-    # that trigger it); against chattering between plan and shield (docs/PLANNER.md "Dwell")
-    shield_dwell: int = 0
-    # hysteresis on the brake trigger: while the shield is on, the rule expert braking below
-    # -shield_release_brake re-arms the dwell (0: off; like the other shield_* settings it acts
-    # only with infeasible_action = "rule", and only with shield_dwell > 0; docs/PLANNER.md "Release")
-    shield_release_brake: float = 0.0
-    # the shield is released only where the switch is cheap: while on, a plan whose first action
-    # differs from the shield's by more than this comfort cost (w_a |da| + w_s |ds|) re-arms the
-    # dwell (0: off; docs/PLANNER.md "Release")
-    shield_release_switch: float = 0.0
-    # the plan's executed acceleration is capped at the rule expert's (on the real observation) plus
-    # this margin (0: off; needs infeasible_action = "rule"): the plan closes in on a leader no
-    # faster than IDM would, so a brake trigger meets a car already easing off (docs/PLANNER.md
-    # "Acceleration envelope")
-    accel_envelope: float = 0.0
     # known efficiency value at the horizon (docs/PLANNER.md): R += gamma^H alive_H
     # sum_{j<K} gamma^j r_effi(v_H), the env's efficiency reward of the decoded final speed held for
     # K = speed_value_steps more steps (0: off)
@@ -205,17 +176,6 @@ class PlannerConfig:
         check_range("planner.memory_weight_floor", self.memory_weight_floor, 0.0, 1.0, hi_open=True)
         check_range("planner.comfort_weight", self.comfort_weight, 0.0, 100.0)
         check_range("planner.comfort_steps", self.comfort_steps, 0, 200)
-        check_range("planner.shield_budget", self.shield_budget, 0.0)
-        check_range("planner.shield_brake", self.shield_brake, 0.0, 1.0)
-        check_range("planner.shield_dwell", self.shield_dwell, 0, 1_000)
-        check_range("planner.shield_release_brake", self.shield_release_brake, 0.0, 1.0)
-        check_range("planner.shield_release_switch", self.shield_release_switch, 0.0)
-        check_range("planner.accel_envelope", self.accel_envelope, 0.0, 2.0)
-        if self.accel_envelope > 0.0 and self.infeasible_action != "rule":
-            raise ConfigError(
-                f"planner.accel_envelope={self.accel_envelope} caps the plan's acceleration at the "
-                "rule expert's and needs planner.infeasible_action='rule'; set it, or accel_envelope=0."
-            )
         check_range("planner.speed_value_steps", self.speed_value_steps, 0, 10_000)
         check_range("planner.speed_value_cost", self.speed_value_cost, 0.0)
         check_range("planner.mean_momentum", self.mean_momentum, 0.0, 1.0, hi_open=True)
@@ -226,11 +186,6 @@ class PlannerConfig:
                 f"planner.speed_value_range={self.speed_value_range!r}: give [v_min, v_max] with "
                 "0 <= v_min < v_max, the env's reward.speed_range, e.g. [10, 30]"
             )
-        if len(self.action_smoothing) != 2 or not all(0.0 <= float(s) < 1.0 for s in self.action_smoothing):
-            raise ConfigError(
-                f"planner.action_smoothing={self.action_smoothing!r}: give one hold factor in [0, 1) "
-                "per action dimension (acceleration, steering), e.g. [0.5, 0.5]; [0, 0] is off."
-            )
         if len(self.comfort_action_weights) != 2 or min(self.comfort_action_weights) < 0.0:
             raise ConfigError(
                 f"planner.comfort_action_weights={self.comfort_action_weights!r}: give two weights "
@@ -239,10 +194,6 @@ class PlannerConfig:
         if self.kernel not in ("fused", "compiled", "reference"):
             raise ConfigError(
                 f"planner.kernel={self.kernel!r}; choose 'fused' (default), 'compiled' or 'reference'."
-            )
-        if self.infeasible_action not in ("lowest_cost", "rule"):
-            raise ConfigError(
-                f"planner.infeasible_action={self.infeasible_action!r}; choose 'lowest_cost' or 'rule'."
             )
         if not (self.use_rl_expert or self.use_memory_expert or self.use_rule_expert):
             raise ConfigError(
@@ -283,8 +234,6 @@ class PlanTrace(NamedTuple):
     plan_return: torch.Tensor  # (B,) R of the executed plan (evaluated in the model)
     plan_cost: torch.Tensor  # (B,) C of the executed plan
     plan_feasible: torch.Tensor  # (B,) bool: plan_cost <= d_H
-    shielded: torch.Tensor  # (B,) bool: the rule expert's action was executed (infeasible_action="rule")
-    shield_left: torch.Tensor  # (B,) long: steps the shield stays on after this one (shield_dwell)
     advantage: torch.Tensor  # (B,) A_raw = J(plan) - mean J(first-iteration candidates), J = R - lambda C
     plan: torch.Tensor  # (B, H, A): the sequence whose first action is executed
 
@@ -299,7 +248,6 @@ class PlanTrace(NamedTuple):
             "planner/plan_return": float(self.plan_return.mean()),
             "planner/plan_cost": float(self.plan_cost.mean()),
             "planner/plan_feasible": float(self.plan_feasible.float().mean()),
-            "planner/shielded": float(self.shielded.float().mean()),
             "planner/advantage": float(self.advantage.mean()),
         }
         for k, name in enumerate(EXPERT_NAMES):
@@ -309,7 +257,7 @@ class PlanTrace(NamedTuple):
 
 
 class PlanResult(NamedTuple):
-    action: torch.Tensor  # (B, A) in [-1, 1]: execute this
+    action: torch.Tensor  # (B, A) in [-1, 1]: the chosen plan's first action (what the method executes)
     memory: PlannerMemory  # warm start for the next decision (final GMM, U_t)
     trace: PlanTrace
 
@@ -554,7 +502,6 @@ def plan(
     lagrange_lambda: float = 0.0,
     critic: Critic | None = None,
     prev_action: torch.Tensor | None = None,
-    shield_left: torch.Tensor | None = None,
 ) -> PlanResult:
     """One GMM-CCEM decision for B envs (module docstring).
 
@@ -572,8 +519,6 @@ def plan(
         critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
         prev_action: ``(B, A)`` the action executed before ``o_t`` (the comfort term's ``a_{-1}``;
             zeros when None).
-        shield_left: ``(B,)`` the previous decision's ``trace.shield_left`` (``shield_dwell``; None:
-            no dwell carried over).
     """
     # -- checks ---------------------------------------------------------------------------------
     if cfg.use_rl_expert and actor is None:
@@ -586,10 +531,6 @@ def plan(
         raise ValueError("planner: pass router=..., or set uniform_router=True (the 'w/o Router' ablation)")
     if cfg.terminal_value and critic is None:
         raise ValueError("planner: terminal_value is on but no critic was passed (critic=...)")
-    if cfg.infeasible_action == "rule" and rule is None:
-        raise ValueError(
-            "planner: infeasible_action='rule' needs the rule expert (rule=...), or use 'lowest_cost'"
-        )
     if not lagrange_lambda >= 0.0:
         raise ValueError(f"planner: lagrange_lambda must be >= 0, got {lagrange_lambda}")
     feat0 = dynamics.features(state)
@@ -765,9 +706,7 @@ def plan(
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
     plan_feasible = plan_c <= cfg.cost_budget
-    action, shielded, shield_left = executed_action(
-        cfg, plan_seq[:, 0], plan_c, prev_action, rule, obs, shield_left
-    )
+    action = plan_seq[:, 0]  # receding horizon: the chosen plan's first action, as it is
     trace = PlanTrace(
         router_weights=weights,
         budget=budget,
@@ -789,8 +728,6 @@ def plan(
         plan_return=plan_r,
         plan_cost=plan_c,
         plan_feasible=plan_feasible,
-        shielded=shielded,
-        shield_left=shield_left,
         advantage=advantage,
         plan=plan_seq,
     )

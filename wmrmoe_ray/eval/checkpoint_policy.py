@@ -20,19 +20,25 @@ from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
 
 
 def build_agent(
-    payload: dict[str, Any], planner: dict[str, Any] | None = None, rule: dict[str, Any] | None = None
+    payload: dict[str, Any],
+    planner: dict[str, Any] | None = None,
+    rule: dict[str, Any] | None = None,
+    safety: dict[str, Any] | None = None,
 ) -> tuple[Any, Any, float]:
     """Parts and :class:`Agent` from a payload; returns ``(agent, method_cfg, lambda)``.
 
-    ``planner`` and ``rule`` override the checkpoint's planner and rule-expert settings (strictly
-    validated): neither has weights, so the horizon, budget ``d_H``, candidates, or the rule
-    expert's IDM/MOBIL parameters and lateral gains may differ from training's.
+    ``planner``, ``rule`` and ``safety`` override the checkpoint's planner, rule-expert and rule
+    safety layer settings (strictly validated): none has weights, so the horizon, budget ``d_H``,
+    candidates, the rule expert's IDM/MOBIL parameters, or whether the safety layer acts may
+    differ from training's. A checkpoint saved before the safety layer left the planner is
+    migrated (:meth:`MethodConfig.from_saved`).
     """
     from wmrmoe_ray.core.agent import Agent
     from wmrmoe_ray.core.config import MethodConfig, build_parts
+    from wmrmoe_ray.core.safety import migrate_saved
 
-    method = payload["method"]
-    for section, override in (("planner", planner), ("rule", rule)):
+    method = migrate_saved(dict(payload["method"]))
+    for section, override in (("planner", planner), ("rule", rule), ("safety", safety)):
         if override:
             method = {**method, section: {**method.get(section, {}), **override}}
     cfg = MethodConfig.from_dict(method)
@@ -65,13 +71,14 @@ class CheckpointBatchPolicy:
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         options = dict(options or {})
         seed = int(options.pop("seed", 0))
-        sections = {name: options.pop(name, {}) for name in ("planner", "rule")}
+        sections = {name: options.pop(name, {}) for name in ("planner", "rule", "safety")}
         flat = [name for name, value in sections.items() if not isinstance(value, dict)]
         if options or flat:
             bad = sorted(options) or flat
             raise ValueError(
-                f"checkpoint policies take the options 'seed', 'planner.<key>' and 'rule.<key>' "
-                f"(e.g. planner.cost_budget=0.5, rule.kp_lateral=1.0), got {bad}"
+                f"checkpoint policies take the options 'seed', 'planner.<key>', 'rule.<key>' and "
+                f"'safety.<key>' (e.g. planner.cost_budget=0.5, rule.kp_lateral=1.0, "
+                f"safety.layer=rule), got {bad}"
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, **sections)

@@ -10,10 +10,10 @@ the plan was feasible, the router weights, and the realised cost of the next H s
 (``gamma_c``-discounted, up to the episode's end). Steps are grouped into *pre-crash* (within H
 steps before a collision) and *other*; the report gives, per group, the mean predicted and
 realised H-step cost, the share of steps whose plan was judged feasible, the mean router
-weights and the share of steps where the rule shield acted (``planner.infeasible_action =
-"rule"``). A world model that sees collisions coming predicts a high cost on pre-crash steps; a
-planner that crashes on plans it judged feasible is misled by the model, not by the constraint.
-No Ray; one process.
+weights and the share of steps where the rule safety layer's shield acted (``safety.layer =
+"rule"``; 0 without the layer). A world model that sees collisions coming predicts a high cost on
+pre-crash steps; a planner that crashes on plans it judged feasible is misled by the model, not by
+the constraint. No Ray; one process.
 """
 
 from __future__ import annotations

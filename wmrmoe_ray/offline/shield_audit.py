@@ -1,16 +1,16 @@
 """Where does a checkpoint's comfort cost come from, and what keeps its rule shield on?
 
 ``python -m wmrmoe_ray.offline.shield_audit --policy RUN_OR_CHECKPOINT [--density medium]
-[--episodes 16] [--seed-bank 1] [--policy-option planner.accel_envelope=0.4 ...] [--json FILE]``
+[--episodes 16] [--seed-bank 1] [--policy-option safety.layer=rule ...] [--json FILE]``
 
 Runs the checkpoint's planner (the same :class:`~wmrmoe_ray.core.agent.Agent` step as
 ``wmrmoe eval``, one env, evaluation seeds of the given bank) and splits every step by what the
 executed action was: a *switch on* (the shield takes over from the plan), a *switch off* (it hands
 back), a *shield* step or a *plan* step. Per group and episode it gives the steps, the comfort
 cost's acceleration and steering parts (the env's ``w_a |da|`` and ``w_s |ddelta|``) and the
-efficiency reward. For the shield (``planner.infeasible_action = "rule"``) it gives the share of
+efficiency reward. For the rule safety layer's shield (``safety.layer = "rule"``) it gives the share of
 steps on which each trigger holds (the plan's cost above its budget, the rule expert braking below
-``-shield_brake`` on the real observation) and on which only the dwell and its releases keep it on,
+``-safety.brake`` on the real observation) and on which only the dwell and its releases keep it on,
 and, at the switches on, the share the brake trigger caused, the rule expert's acceleration and the
 executed acceleration of the step before. No Ray; one process.
 """
@@ -44,8 +44,9 @@ def audit(
     policy = CheckpointPolicy(policy_path, CMDPConfig(), options or {})
     env_cfg = CMDPConfig.from_dict({**policy.env_config, "density": density})
     env = HighwayCMDPEnv(env_cfg)
-    pc, rule = policy.cfg.planner, policy.agent.parts.rule
-    budget = pc.shield_budget if pc.shield_budget > 0.0 else pc.cost_budget
+    sc, layer = policy.cfg.safety, policy.agent.safety
+    rule = layer.rule if layer is not None else policy.agent.parts.rule
+    budget = layer.budget if layer is not None else float("inf")
     w_a, w_s = env_cfg.reward.w_a, env_cfg.reward.w_s
     rows: list[dict[str, Any]] = []
     crashes = 0
@@ -69,7 +70,7 @@ def audit(
                     "group": group,
                     "shielded": shielded,
                     "cost_trigger": float(trace["plan_cost"][0]) > budget,
-                    "brake_trigger": pc.shield_brake > 0.0 and float(safe[0]) < -pc.shield_brake,
+                    "brake_trigger": layer is not None and sc.brake > 0.0 and float(safe[0]) < -sc.brake,
                     "rule_accel": float(safe[0]),
                     "prev_accel": float(prev[0]),
                     "comfort_accel": -w_a * float(da),
@@ -166,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     check_audit_args(p, a)
     try:
-        options = parse_assignments(a.policy_option, "--policy-option", "planner.accel_envelope=0.4")
+        options = parse_assignments(a.policy_option, "--policy-option", "safety.layer=rule")
     except UsageError as exc:
         p.error(str(exc))
     torch.set_num_threads(1)
