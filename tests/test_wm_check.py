@@ -179,3 +179,193 @@ def test_collected_rows_follow_the_batch_conventions():
         assert row["prev_action"] == prev["action"] and row["t"] == prev["t"] + 1
     assert all(r["episode"] == episode_seed(0, 0, True) for r in rows)
     assert episode_seed(0, 0, True) != episode_seed(0, 0, False)
+
+
+# -- checkpoint mode (--policy) ------------------------------------------------------------------
+CKPT_ENV = {"vehicles_count": 10, "duration": 3.0, "ego_spacing": 0.5}  # 3 s episodes
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A `wmrmoe train --out` layout: the policy file of the debug preset in ``run/checkpoint/``."""
+    from .conftest import write_debug_checkpoint
+
+    run = tmp_path_factory.mktemp("run")
+    (run / "checkpoint").mkdir()
+    write_debug_checkpoint(run / "checkpoint", 0.3, CKPT_ENV)
+    return run
+
+
+def _policy_args(policy, out, *extra):
+    argv = ["--policy", str(policy), "--out", str(out), "--density", "high", "--no-progress"]
+    return [*argv, "--bootstrap", "20", *extra]
+
+
+# the collect behaviour with many long bursts: evaluation episodes 3 and 7 end in a collision
+BURSTY = ["--behaviour", "collect"] + [
+    a for kv in ("burst_prob=0.5", "burst_steer=0.3", "burst_len=[10, 20]") for a in ("--collect-set", kv)
+]
+
+
+def test_checkpoint_mode_end_to_end(run_dir, tmp_path, one_thread):
+    import pyarrow.parquet as pq
+
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.eval.checkpoint_policy import build_agent
+    from wmrmoe_ray.eval.seeds import is_eval_seed
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
+
+    ckpt_file = run_dir / "checkpoint" / POLICY_FILE
+    before = ckpt_file.read_bytes()
+    out = tmp_path / "check"
+    extra = ["--episodes", "3", "--min-collisions", "2", "--max-episodes", "12", *BURSTY]
+    assert wm_check.main(_policy_args(run_dir, out, *extra)) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["heldout.parquet", "results.json", "results.md"]
+    assert ckpt_file.read_bytes() == before and sorted(p.name for p in run_dir.rglob("*")) == [
+        "checkpoint",
+        POLICY_FILE,
+    ]
+    res = json.loads((out / "results.json").read_text())
+    debug = MethodConfig.from_preset("debug").planner
+    assert res["horizon"] == debug.horizon and res["gamma_c"] == debug.gamma_c
+    assert res["horizon_source"] == "checkpoint planner" and res["collision_window"] == 10
+    assert res["checkpoint"] == str(run_dir / "checkpoint") and res["lagrange_lambda"] == pytest.approx(0.3)
+    # the stop rule: at least 3 episodes and 2 collisions (or the cap), and no episode more
+    data = res["data"]
+    n, crashes = data["heldout"]["episodes"], data["heldout"]["collisions"]
+    assert data["min_collisions_reached"] and n < 12
+    eps = wm_check.episodes_from_table(out / "heldout.parquet")
+    seeds = [int(e) for e in pq.read_table(out / "heldout.parquet")["episode"].to_pylist()]
+    assert all(is_eval_seed(s) for s in seeds) and len(set(seeds)) == n == len(eps)
+    assert n >= 3 and crashes >= 2 and eps[-1]["crashed"][-1]  # stopped at the second collision
+    assert sum(e["crashed"][-1] for e in eps[:-1]) == 1
+    ev = res["evaluation"]
+    assert 0 < ev["pre_collision_start_points"] <= 10 * crashes
+    for key in ("world_model", "constant_velocity"):
+        m = ev[key]
+        assert 0.0 <= m["auroc_collision_window"] <= 1.0 and -1.0 <= m["spearman"] <= 1.0
+        assert m["pre_collision_realised_cost"] > 0.0 and m["pre_collision_predicted_cost"] >= 0.0
+        assert m["pre_collision_ratio"] == pytest.approx(
+            m["pre_collision_predicted_cost"] / m["pre_collision_realised_cost"]
+        )
+        lo, hi = ev["bootstrap_95"][f"{key}/auroc_collision_window"]
+        assert 0.0 <= lo <= hi <= 1.0
+    assert set(res["targets_met"]) == {"auroc", "pre_collision_ratio"}
+    md = (out / "results.md").read_text()
+    assert "| checkpoint world model |" in md and ("pass" in md or "fail" in md)
+    # the figures are those of the checkpoint's own world model on the written episodes
+    agent, cfg, _ = build_agent(load_policy_payload(str(run_dir / "checkpoint")))
+    env_cfg = CMDPConfig.from_dict(res["env_config"])
+    pr = wm_check.predict_heldout(
+        agent.parts.world_model.eval(), eps, 3, cfg.planner.gamma_c, 8, 1, 0, env_cfg, False, 10
+    )
+    label = pr["real"]["collision_window"]
+    assert int(label.sum()) == ev["pre_collision_start_points"]
+    again = wm_check.risk_figures(pr["world_model"]["dc"], pr["real"]["dc"], label)
+    assert again == pytest.approx({k: ev["world_model"][k] for k in again}, nan_ok=True)
+    # results are not overwritten without --overwrite
+    assert wm_check.main(_policy_args(run_dir, out, *extra)) == 2
+
+
+@pytest.mark.parametrize("behaviour", ["explore", "plan"])
+def test_checkpoint_mode_runs_the_checkpoints_own_policies(run_dir, tmp_path, behaviour, one_thread):
+    out = tmp_path / behaviour
+    argv = _policy_args(run_dir / "checkpoint", out, "--behaviour", behaviour, "--episodes", "2")
+    argv += ["--min-collisions", "0", "--max-episodes", "2", "--bootstrap", "0", "--collision-window", "4"]
+    assert wm_check.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["data"]["heldout"]["episodes"] == 2 and res["data"]["behaviour"] == behaviour
+    assert res["evaluation"]["start_points"] > 0 and res["collision_window"] == 4
+    eps = wm_check.episodes_from_table(out / "heldout.parquet")
+    for ep in eps:  # the batch conventions of collect.py
+        np.testing.assert_array_equal(ep["prev_action"][1:], ep["action"][:-1])
+        assert ep["is_first"][0] and not ep["is_first"][1:].any() and np.all(np.abs(ep["action"]) <= 1.0)
+
+
+def test_checkpoint_mode_rejects_a_missing_or_corrupt_checkpoint(run_dir, tmp_path, capsys):
+    import torch
+
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE
+
+    out = tmp_path / "x"
+    assert wm_check.main(_policy_args(tmp_path / "nowhere", out)) == 2
+    assert "does not exist" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert wm_check.main(_policy_args(empty, out)) == 2
+    assert f"no {POLICY_FILE}" in capsys.readouterr().err
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / POLICY_FILE).write_bytes(b"not a torch file")
+    assert wm_check.main(_policy_args(corrupt, out)) == 2
+    assert "corrupt or unreadable" in capsys.readouterr().err
+    payload = torch.load(run_dir / "checkpoint" / POLICY_FILE, weights_only=True)
+    payload["state_dict"] = {
+        k: v for k, v in payload["state_dict"].items() if not k.startswith("world_model.")
+    }
+    mismatched = tmp_path / "mismatched"
+    mismatched.mkdir()
+    torch.save(payload, mismatched / POLICY_FILE)
+    assert wm_check.main(_policy_args(mismatched, out)) == 2
+    assert "does not build the method" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--steps", "10"],
+        ["--train-updates", "5"],
+        ["--set", "deter=8"],
+        ["--data", "/tmp"],
+        ["--min-collisions", "-1"],
+        ["--max-episodes", "1", "--episodes", "2"],
+        ["--collision-window", "0"],
+        ["--density", "heavy"],
+        ["--collect-set", "burst_prob=0.5"],  # behaviour settings need --behaviour collect
+        ["--collect-set", "env.vehicle_count=3"],
+        ["--seed-bank", "5000"],
+    ],
+)
+def test_checkpoint_mode_rejects_bad_arguments(run_dir, tmp_path, extra, capsys):
+    assert wm_check.main(_policy_args(run_dir, tmp_path / "x", *extra)) == 2
+    assert "error" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_checkpoint_options_need_policy(tmp_path, capsys):
+    assert wm_check.main([*_args(tmp_path / "x"), "--collision-window", "5"]) == 2
+    assert "only apply with --policy" in capsys.readouterr().err
+
+
+def test_checkpoint_metrics_on_a_hand_made_example():
+    # positives score 0.9 and 0.3, negatives 0.1, 0.5, 0.3: pairs won 3 + (1 + 0 + 0.5) of 6
+    pred = np.array([0.9, 0.1, 0.3, 0.5, 0.3])
+    label = np.array([True, False, True, False, False])
+    real = np.array([2.0, 0.0, 1.0, 0.2, 0.1])
+    f = wm_check.risk_figures(pred, real, label)
+    assert f["auroc_collision_window"] == pytest.approx(4.5 / 6)
+    assert f["pre_collision_predicted_cost"] == pytest.approx(0.6)
+    assert f["pre_collision_realised_cost"] == pytest.approx(1.5)
+    assert f["pre_collision_ratio"] == pytest.approx(0.4)
+    assert f["other_predicted_cost"] == pytest.approx(0.3) and f["other_realised_cost"] == pytest.approx(0.1)
+    # ranks of pred (1.5 tie) against ranks of real: 5,1,2.5,4,2.5 vs 5,1,4,3,2
+    assert f["spearman"] == pytest.approx(np.corrcoef([5, 1, 2.5, 4, 2.5], [5, 1, 4, 3, 2])[0, 1])
+    assert wm_check.policy_targets_met(f) == {"auroc": False, "pre_collision_ratio": False}
+    good = wm_check.risk_figures(np.array([5.0, 0.0, 4.0, 0.1, 0.2]), real, label)
+    assert good["auroc_collision_window"] == 1.0 and good["pre_collision_ratio"] == pytest.approx(3.0)
+    assert wm_check.policy_targets_met(good) == {"auroc": True, "pre_collision_ratio": True}
+    # no pre-collision steps, or none with a realised cost: no ratio, and a NaN target fails
+    none = wm_check.risk_figures(pred, real, np.zeros(5, dtype=bool))
+    assert math.isnan(none["pre_collision_ratio"]) and math.isnan(none["auroc_collision_window"])
+    assert wm_check.policy_targets_met(none) == {"auroc": False, "pre_collision_ratio": False}
+    assert math.isnan(wm_check.pre_collision_cost(pred, np.zeros(5), label)["ratio"])
+
+
+def test_collision_window_label():
+    crashed = np.zeros(21, dtype=bool)
+    crashed[20] = True  # collision on arriving at o_20
+    ep = {"crashed": crashed}
+    ts = np.arange(20)
+    np.testing.assert_array_equal(wm_check.collision_within(ep, ts, 10), ts >= 10)
+    np.testing.assert_array_equal(wm_check.collision_within(ep, ts, 1), ts == 19)

@@ -88,8 +88,14 @@ def episode_seed(seed: int, index: int, heldout: bool) -> int:
     return seed * SEED_STRIDE + (HELDOUT_OFFSET if heldout else 0) + index
 
 
-def run_episode(cfg: CollectConfig, seed: int, index: int, heldout: bool) -> list[dict[str, Any]]:
-    """One episode under the behaviour policy; rows as in the module docstring."""
+def run_episode(
+    cfg: CollectConfig, seed: int, index: int, heldout: bool, env_seed: int | None = None
+) -> list[dict[str, Any]]:
+    """One episode under the behaviour policy; rows as in the module docstring.
+
+    ``env_seed`` replaces :func:`episode_seed` as the env's seed (``wm-check --policy`` passes
+    evaluation seeds, wmrmoe_ray/eval/seeds.py); the behaviour noise still follows ``(seed, index)``.
+    """
     import torch
 
     from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
@@ -98,7 +104,7 @@ def run_episode(cfg: CollectConfig, seed: int, index: int, heldout: bool) -> lis
     torch.set_num_threads(1)
     density = cfg.densities[index % len(cfg.densities)]
     env = HighwayCMDPEnv(config={**cfg.env, "density": density})
-    env_seed = episode_seed(seed, index, heldout)
+    env_seed = episode_seed(seed, index, heldout) if env_seed is None else int(env_seed)
     rng = np.random.default_rng([seed, index, int(heldout)])
     sigma = float(rng.uniform(*cfg.noise_std))
     aggressive = bool(rng.random() < cfg.aggressive_prob)

@@ -20,6 +20,22 @@
 Targets (issue 4 acceptance): Spearman >= 0.7, AUROC >= 0.9, after training on >= 20 000 steps.
 ``gamma_c = 0.97`` by default: over H = 15 the last step still weighs 0.65, so late events count.
 Writes ``results.json``, ``results.md``, ``world_model.pt`` (and the collected Parquet files) in ``--out``.
+
+**Checkpoint mode**: ``wmrmoe wm-check --policy RUN_OR_CHECKPOINT --out DIR [--episodes 50]
+[--min-collisions 20] [--max-episodes 500] [--density medium] [--behaviour explore] [--noise 0.3]
+[--collision-window 10] [--seed-bank 0]`` judges the world model of a ``wmrmoe train`` checkpoint
+(``wmrmoe_policy.pt``, read with ``weights_only=True``; nothing is trained or written outside
+``--out``). Held-out episodes run on evaluation seeds (wmrmoe_ray/eval/seeds.py, disjoint from every
+training seed) in the checkpoint's own env config at ``--density``, under a noisy behaviour policy:
+``explore`` (the checkpoint's prefill policy: rule expert, aggressive episodes, bursts, plus
+Gaussian noise ``--noise``), ``collect`` (this module's rule expert plus OU noise of std ``--noise``
+and bursts) or ``plan`` (the checkpoint's planner plus Gaussian noise). Episodes are added, in seed
+order, until there are at least ``--episodes`` of them and ``--min-collisions`` collisions, or
+``--max-episodes``. ``H`` and ``gamma_c`` default to the checkpoint's planner. Figures, for the
+world model and the constant-velocity reference: the AUROC of the predicted H-step cost for "a
+collision within ``--collision-window`` steps"; over those pre-collision start points the mean
+predicted and realised H-step cost and their ratio; the Spearman figure as above. Targets:
+AUROC >= 0.95, ratio >= 0.5. Writes ``results.json``, ``results.md``, ``heldout.parquet``.
 """
 
 from __future__ import annotations
@@ -40,6 +56,23 @@ from wmrmoe_ray.cli import UsageError, parse_assignments
 TARGETS = {"spearman": 0.7, "auroc": 0.9}
 MIN_TRAIN_STEPS = 20_000
 RESULT_FILES = ("results.json", "results.md", "world_model.pt")
+DEFAULT_HORIZON, DEFAULT_GAMMA_C = 15, 0.97  # without --policy (with it: the checkpoint's planner)
+# checkpoint mode (--policy): a world model that sees collisions coming ranks the steps before
+# them high and does not under-predict their cost by more than half
+POLICY_TARGETS = {"auroc": 0.95, "pre_collision_ratio": 0.5}
+POLICY_RESULT_FILES = ("results.json", "results.md", "heldout.parquet")
+BEHAVIOURS = ("explore", "collect", "plan")
+TRAINING_ONLY = ("steps", "eval_steps", "train_updates", "time_budget", "data", "model", "wm_set")
+POLICY_ONLY = (
+    "episodes",
+    "max_episodes",
+    "min_collisions",
+    "density",
+    "behaviour",
+    "noise",
+    "collision_window",
+    "seed_bank",
+)
 
 
 # -- arguments ----------------------------------------------------------------------------------
@@ -59,8 +92,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="collection and training seed 0..999 (%(default)s)")
     p.add_argument("--workers", type=int, default=1, help="collection processes (%(default)s)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for training (%(default)s)")
-    p.add_argument("--horizon", type=int, default=15, help="open-loop horizon H (%(default)s)")
-    p.add_argument("--gamma-c", type=float, default=0.97, help="cost discount gamma_c (%(default)s)")
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help=f"open-loop horizon H ({DEFAULT_HORIZON}; with --policy: the checkpoint's planner horizon)",
+    )
+    p.add_argument(
+        "--gamma-c",
+        type=float,
+        default=None,
+        help=f"cost discount gamma_c ({DEFAULT_GAMMA_C}; with --policy: the checkpoint planner's)",
+    )
     p.add_argument("--samples", type=int, default=8, help="latent samples per start point (%(default)s)")
     p.add_argument("--eval-stride", type=int, default=1, help="use every k-th start point (%(default)s)")
     p.add_argument(
@@ -85,7 +128,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    c = p.add_argument_group("checkpoint mode: judge a trained checkpoint's world model (no training)")
+    c.add_argument("--policy", default=None, help="a `wmrmoe train` run directory or checkpoint")
+    c.add_argument("--episodes", type=int, default=50, help="held-out episodes at least (%(default)s)")
+    c.add_argument(
+        "--min-collisions",
+        type=int,
+        default=20,
+        help="add episodes until this many end in a collision (%(default)s)",
+    )
+    c.add_argument("--max-episodes", type=int, default=500, help="cap on held-out episodes (%(default)s)")
+    c.add_argument("--density", default="medium", help="traffic density (%(default)s)")
+    c.add_argument(
+        "--behaviour",
+        choices=BEHAVIOURS,
+        default="explore",
+        help="noisy behaviour policy (module docstring; %(default)s)",
+    )
+    c.add_argument("--noise", type=float, default=0.3, help="behaviour noise std (%(default)s)")
+    c.add_argument(
+        "--collision-window",
+        type=int,
+        default=10,
+        help="label: a collision within this many steps (%(default)s)",
+    )
+    c.add_argument("--seed-bank", type=int, default=0, help="evaluation seed bank (%(default)s)")
     return p
+
+
+def _explicit(args: argparse.Namespace, names: tuple[str, ...]) -> list[str]:
+    """The options among ``names`` given a value other than their default."""
+    defaults = build_parser()
+    return ["--" + n.replace("_", "-") for n in names if getattr(args, n) != defaults.get_default(n)]
 
 
 def prepare(args: argparse.Namespace) -> dict[str, Any]:
@@ -94,6 +168,13 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
     from wmrmoe_ray.core.world_model import WorldModelConfig
     from wmrmoe_ray.offline.collect import MAX_SEED, CollectConfig
 
+    if args.policy is not None:
+        return prepare_policy(args)
+    stray = _explicit(args, POLICY_ONLY)
+    if stray:
+        raise UsageError(f"{', '.join(stray)} only apply with --policy (checkpoint mode).")
+    args.horizon = DEFAULT_HORIZON if args.horizon is None else args.horizon
+    args.gamma_c = DEFAULT_GAMMA_C if args.gamma_c is None else args.gamma_c
     checks = [
         (args.steps >= 1, f"--steps {args.steps}: give at least 1 (the acceptance run needs >= 20000)."),
         (args.eval_steps >= 1, f"--eval-steps {args.eval_steps}: give at least 1."),
@@ -358,6 +439,99 @@ def auroc(score: np.ndarray, label: np.ndarray) -> float:
     return float((r[label].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+def pre_collision_cost(pred: np.ndarray, real: np.ndarray, pre: np.ndarray) -> dict[str, float]:
+    """Mean predicted and realised H-step cost over the start points ``pre`` (a collision within
+    the window) and ``predicted / realised``; NaN without such points or with zero realised cost."""
+    pre = pre.astype(bool)
+    if not pre.any():
+        return {"predicted": math.nan, "realised": math.nan, "ratio": math.nan}
+    p, r = float(pred[pre].mean()), float(real[pre].mean())
+    return {"predicted": p, "realised": r, "ratio": p / r if r > 0 else math.nan}
+
+
+def risk_figures(pred: np.ndarray, real: np.ndarray, label: np.ndarray) -> dict[str, Any]:
+    """Checkpoint-mode figures of one predictor: ``pred``, ``real`` H-step costs, ``label`` = a
+    collision within the window, all ``(n,)`` over the same start points."""
+    assert pred.shape == real.shape == label.shape, (pred.shape, real.shape, label.shape)
+    pre = pre_collision_cost(pred, real, label)
+    other = pre_collision_cost(pred, real, ~label.astype(bool))
+    return {
+        "auroc_collision_window": auroc(pred, label),
+        "pre_collision_predicted_cost": pre["predicted"],
+        "pre_collision_realised_cost": pre["realised"],
+        "pre_collision_ratio": pre["ratio"],
+        "other_predicted_cost": other["predicted"],
+        "other_realised_cost": other["realised"],
+        "spearman": spearman(pred, real),
+        "mae_discounted_cost": float(np.abs(pred - real).mean()),
+    }
+
+
+def policy_targets_met(figures: dict[str, Any]) -> dict[str, bool]:
+    """Pass/fail of :data:`POLICY_TARGETS` (NaN fails)."""
+    return {
+        "auroc": bool(figures["auroc_collision_window"] >= POLICY_TARGETS["auroc"]),
+        "pre_collision_ratio": bool(figures["pre_collision_ratio"] >= POLICY_TARGETS["pre_collision_ratio"]),
+    }
+
+
+def collision_within(ep: dict[str, np.ndarray], ts: np.ndarray, window: int) -> np.ndarray:
+    """``(n,)`` bool: a collision on arriving at one of ``o_{t+1} .. o_{t+window}``."""
+    crashed = ep["crashed"]
+    return np.asarray([bool(crashed[t + 1 : t + 1 + window].any()) for t in ts], dtype=bool)
+
+
+def predict_heldout(
+    wm: Any,
+    episodes: list[dict[str, np.ndarray]],
+    horizon: int,
+    gamma_c: float,
+    samples: int,
+    stride: int,
+    seed: int,
+    env_cfg: Any,
+    progress: bool,
+    window: int | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Real targets and both predictors' figures at every start point, concatenated over episodes.
+
+    With ``window``, a start point also needs its label window ``t+1..t+window`` inside the
+    episode (or ending at its termination), and ``real["collision_window"]`` is that label.
+    """
+    from tqdm import tqdm
+
+    need = horizon if window is None else max(horizon, window)
+    episode_of: list[np.ndarray] = []
+    real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
+    if window is not None:
+        real["collision_window"] = []
+    wm_p: dict[str, list[np.ndarray]] = {"dc": [], "termination": []}
+    cv_p: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
+    for i, ep in enumerate(tqdm(episodes, desc="open-loop evaluation", disable=not progress)):
+        ts = start_points(ep, need, stride)
+        if ts.size == 0:
+            continue
+        episode_of.append(np.full(ts.size, i))
+        targets = real_targets(ep, ts, horizon, gamma_c)
+        if window is not None:
+            targets["collision_window"] = collision_within(ep, ts, window)
+        for d, src in (
+            (real, targets),
+            (wm_p, world_model_predictions(wm, ep, ts, horizon, gamma_c, samples, seed + i)),
+            (cv_p, constant_velocity_predictions(ep["obs"][ts], horizon, gamma_c, env_cfg)),
+        ):
+            for key, value in src.items():
+                d[key].append(value)
+    if not real["dc"]:
+        raise UsageError("no held-out start point has a full window; collect more or longer episodes.")
+    return {
+        "episode": {"index": np.concatenate(episode_of)},
+        "real": {k: np.concatenate(v) for k, v in real.items()},
+        "world_model": {k: np.concatenate(v) for k, v in wm_p.items()},
+        "constant_velocity": {k: np.concatenate(v) for k, v in cv_p.items()},
+    }
+
+
 def evaluate(
     wm: Any,
     episodes: list[dict[str, np.ndarray]],
@@ -370,31 +544,10 @@ def evaluate(
     progress: bool,
     bootstrap: int = 0,
 ) -> dict[str, Any]:
-    from tqdm import tqdm
-
-    episode_of: list[np.ndarray] = []
-    real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
-    wm_p: dict[str, list[np.ndarray]] = {"dc": [], "termination": []}
-    cv_p: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
     t0 = time.perf_counter()
-    for i, ep in enumerate(tqdm(episodes, desc="open-loop evaluation", disable=not progress)):
-        ts = start_points(ep, horizon, stride)
-        if ts.size == 0:
-            continue
-        episode_of.append(np.full(ts.size, i))
-        for d, src in (
-            (real, real_targets(ep, ts, horizon, gamma_c)),
-            (wm_p, world_model_predictions(wm, ep, ts, horizon, gamma_c, samples, seed + i)),
-            (cv_p, constant_velocity_predictions(ep["obs"][ts], horizon, gamma_c, env_cfg)),
-        ):
-            for key, value in src.items():
-                d[key].append(value)
-    if not real["dc"]:
-        raise UsageError("no held-out start point has a full window; collect more or longer episodes.")
-    r = {k: np.concatenate(v) for k, v in real.items()}
-    w = {k: np.concatenate(v) for k, v in wm_p.items()}
-    c = {k: np.concatenate(v) for k, v in cv_p.items()}
-    intervals = _bootstrap(np.concatenate(episode_of), r, w["dc"], c["dc"], bootstrap, seed)
+    pr = predict_heldout(wm, episodes, horizon, gamma_c, samples, stride, seed, env_cfg, progress)
+    r, w, c = pr["real"], pr["world_model"], pr["constant_velocity"]
+    intervals = _bootstrap(pr["episode"]["index"], r, w["dc"], c["dc"], bootstrap, seed)
     return {
         "start_points": len(r["dc"]),
         "bootstrap_95": intervals,
@@ -431,19 +584,25 @@ def _bootstrap(
 ) -> dict[str, Any]:
     """95 % percentile intervals over ``n`` resamples of whole held-out *episodes* (start points
     of one episode are strongly correlated, so resampling them singly would overstate precision)."""
+    figures: dict[str, Any] = {}
+    for p, dc in (("world_model", wm_dc), ("constant_velocity", cv_dc)):
+        figures[f"{p}/spearman"] = lambda idx, dc=dc: spearman(dc[idx], real["dc"][idx])
+        figures[f"{p}/auroc_collision"] = lambda idx, dc=dc: auroc(dc[idx], real["collision"][idx])
+    return bootstrap_intervals(episode, figures, n, seed)
+
+
+def bootstrap_intervals(episode: np.ndarray, figures: dict[str, Any], n: int, seed: int) -> dict[str, Any]:
+    """95 % percentile intervals of ``figures[name](rows) -> float`` over ``n`` episode resamples."""
     if n <= 0:
         return {}
     rng = np.random.default_rng(seed)
     ids = np.unique(episode)
     rows = {e: np.flatnonzero(episode == e) for e in ids}
-    draws: dict[str, list[float]] = {
-        f"{p}/{m}": [] for p in ("world_model", "constant_velocity") for m in ("spearman", "auroc_collision")
-    }
+    draws: dict[str, list[float]] = {name: [] for name in figures}
     for _ in range(n):
         idx = np.concatenate([rows[e] for e in rng.choice(ids, size=ids.size, replace=True)])
-        for p, dc in (("world_model", wm_dc), ("constant_velocity", cv_dc)):
-            draws[f"{p}/spearman"].append(spearman(dc[idx], real["dc"][idx]))
-            draws[f"{p}/auroc_collision"].append(auroc(dc[idx], real["collision"][idx]))
+        for name, figure in figures.items():
+            draws[name].append(figure(idx))
     out: dict[str, Any] = {"resamples": n, "unit": "held-out episode"}
     for key, values in draws.items():
         v = np.asarray(values, dtype=np.float64)
@@ -508,6 +667,455 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# -- checkpoint mode (--policy) ---------------------------------------------------------------------
+_AGENTS: dict[str, tuple[Any, float]] = {}  # per process: checkpoint dir -> (agent, lambda)
+
+
+def _load_agent(ckpt_dir: str) -> tuple[Any, Any, float, dict[str, Any]]:
+    """``(agent, method config, lambda, env config)`` of a checkpoint; ValueError names the problem."""
+    from wmrmoe_ray.eval.checkpoint_policy import build_agent
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
+
+    payload = load_policy_payload(ckpt_dir)
+    try:
+        agent, cfg, lam = build_agent(payload)
+    except (KeyError, RuntimeError, TypeError, ValueError) as exc:  # missing or mismatched tensors
+        raise ValueError(
+            f"{ckpt_dir}/{POLICY_FILE} does not build the method ({exc}); use another checkpoint."
+        ) from None
+    agent.parts.world_model.eval()
+    _AGENTS[ckpt_dir] = (agent, lam)
+    return agent, cfg, lam, dict(payload.get("env_config") or {})
+
+
+def prepare_policy(args: argparse.Namespace) -> dict[str, Any]:
+    """Checkpoint mode: every check, and the checkpoint loaded, before any episode runs."""
+    from wmrmoe_ray.core.strict_config import from_mapping
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.checkpoint_policy import resolve_checkpoint_dir
+    from wmrmoe_ray.eval.seeds import BANK_SIZE, MAX_BANK
+    from wmrmoe_ray.offline.collect import MAX_SEED, CollectConfig
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE
+
+    stray = _explicit(args, TRAINING_ONLY)
+    if stray:
+        raise UsageError(f"{', '.join(stray)} do not apply with --policy (its world model is not retrained).")
+    checks = [
+        (args.episodes >= 1, f"--episodes {args.episodes}: give at least 1."),
+        (args.min_collisions >= 0, f"--min-collisions {args.min_collisions}: give 0 or more."),
+        (
+            args.episodes <= args.max_episodes <= BANK_SIZE,
+            f"--max-episodes {args.max_episodes}: use --episodes ({args.episodes}) .. {BANK_SIZE}.",
+        ),
+        (args.noise >= 0.0, f"--noise {args.noise}: give a std >= 0."),
+        (1 <= args.collision_window <= 100, f"--collision-window {args.collision_window}: use 1..100."),
+        (0 <= args.seed_bank <= MAX_BANK, f"--seed-bank {args.seed_bank}: use 0..{MAX_BANK}."),
+        (0 <= args.seed <= MAX_SEED, f"--seed {args.seed}: use 0..{MAX_SEED}."),
+        (args.workers >= 1, "--workers must be >= 1."),
+        (args.threads >= 1, "--threads must be >= 1."),
+        (args.horizon is None or 1 <= args.horizon <= 100, f"--horizon {args.horizon}: use 1..100."),
+        (
+            args.gamma_c is None or 0.0 < args.gamma_c <= 1.0,
+            f"--gamma-c {args.gamma_c}: use a value in (0, 1].",
+        ),
+        (args.samples >= 1, "--samples must be >= 1."),
+        (args.eval_stride >= 1, "--eval-stride must be >= 1."),
+        (args.bootstrap >= 0, "--bootstrap must be >= 0."),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise UsageError(msg)
+    if not Path(args.policy).exists():
+        raise UsageError(f"--policy {args.policy} does not exist; give a `wmrmoe train --out` directory.")
+    ckpt_dir = resolve_checkpoint_dir(args.policy)
+    if not (Path(ckpt_dir) / POLICY_FILE).is_file():
+        raise UsageError(
+            f"--policy {args.policy}: no {POLICY_FILE} there or in its checkpoint/; "
+            "give a `wmrmoe train --out` directory."
+        )
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; pass a directory.")
+    existing = [f for f in POLICY_RESULT_FILES if (out / f).exists()]
+    if existing and not args.overwrite:
+        raise UsageError(f"--out {out} already holds {', '.join(existing)}; pass --overwrite or another dir.")
+    try:
+        agent, cfg, lam, ckpt_env = _load_agent(ckpt_dir)
+    except ValueError as exc:
+        raise UsageError(f"--policy {args.policy}: {exc}") from None
+    overrides = parse_assignments(args.collect_set, "--collect-set", "env.vehicles_count=30")
+    env = {**ckpt_env, **overrides.pop("env", {})}
+    env.pop("density", None)  # --density decides
+    env_cfg = CMDPConfig.from_dict(env, density=args.density)  # raises on a bad density or key
+    collect_cfg = None
+    if args.behaviour == "collect":
+        base = {"densities": [args.density], "noise_std": [args.noise, args.noise], "env": env}
+        collect_cfg = from_mapping(CollectConfig, {**base, **overrides})
+    elif overrides:
+        raise UsageError(
+            f"--collect-set {', '.join(sorted(overrides))}: behaviour settings apply to --behaviour "
+            "collect; with explore or plan only env.KEY=VALUE is read."
+        )
+    return {
+        "out": out,
+        "checkpoint": ckpt_dir,
+        "agent": agent,
+        "method": cfg,
+        "lagrange_lambda": lam,
+        "checkpoint_env": ckpt_env,
+        "env": env,
+        "env_cfg": env_cfg,
+        "collect": collect_cfg,
+        "horizon": cfg.planner.horizon if args.horizon is None else args.horizon,
+        "gamma_c": cfg.planner.gamma_c if args.gamma_c is None else args.gamma_c,
+    }
+
+
+def run_agent_episode(
+    agent: Any,
+    lagrange_lambda: float,
+    env_config: dict[str, Any],
+    env_seed: int,
+    mode: str,
+    noise: float,
+    seed: int,
+) -> list[dict[str, Any]]:
+    """One episode with the checkpoint's agent (``mode`` ``explore`` or ``plan``, plus Gaussian
+    ``noise``); rows as in :mod:`wmrmoe_ray.offline.collect`. Its generator follows
+    ``(seed, env_seed)`` only, so the episode does not depend on the worker that ran it."""
+    import torch
+
+    from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+
+    env = HighwayCMDPEnv(config=env_config)
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + env_seed)
+    state = agent.initial_state(1)
+    first = torch.ones(1, dtype=torch.bool)
+    obs, info = env.reset(seed=env_seed)
+    base = {"split": "heldout", "episode": env_seed, "density": env_config["density"], "behaviour": mode}
+    rows: list[dict[str, Any]] = []
+    prev_action, reward, cost, info = np.zeros(2), 0.0, 0.0, {}
+    t = 0
+    while True:
+        action, state, _ = agent.step(
+            state,
+            torch.as_tensor(obs, dtype=torch.float32)[None],
+            first,
+            lagrange_lambda=lagrange_lambda,
+            generator=gen,
+            mode=mode,
+            noise=noise,
+        )
+        first = torch.zeros(1, dtype=torch.bool)
+        a = action[0].numpy().astype(np.float64)
+        rows.append(_row(base, t, obs, prev_action, a, reward, cost, info, is_last=False, cont=1.0))
+        obs, reward, terminated, truncated, info = env.step(a)
+        prev_action, cost, t = a, float(info["cost"]), t + 1
+        if terminated or truncated:
+            last = _row(
+                base, t, obs, prev_action, np.zeros(2), reward, cost, info, True, 0.0 if terminated else 1.0
+            )
+            rows.append(last)
+            break
+    env.close()
+    return rows
+
+
+def _row(
+    base: dict[str, Any],
+    t: int,
+    obs: np.ndarray,
+    prev_action: np.ndarray,
+    action: np.ndarray,
+    reward: float,
+    cost: float,
+    info: dict[str, Any],
+    is_last: bool,
+    cont: float,
+) -> dict[str, Any]:
+    return {
+        **base,
+        "t": t,
+        "obs": np.asarray(obs, dtype=np.float32).tolist(),
+        "prev_action": prev_action.astype(np.float32).tolist(),
+        "action": action.astype(np.float32).tolist(),
+        "reward": float(reward),
+        "cost": float(cost),
+        "cost_drf": float(info.get("cost_drf", 0.0)),
+        "crashed": bool(info.get("crashed", False)),
+        "offroad": bool(info.get("offroad", False)),
+        "is_first": t == 0,
+        "is_last": is_last,
+        "cont": cont,
+    }
+
+
+def _heldout_job(job: dict[str, Any]) -> list[list[dict[str, Any]]]:
+    """Episodes ``job["indices"]`` of the evaluation seed list (one worker's share of a wave)."""
+    import torch
+
+    from wmrmoe_ray.offline.collect import run_episode
+
+    torch.set_num_threads(1)
+    out = []
+    for i in job["indices"]:
+        env_seed = job["seeds"][i]
+        if job["behaviour"] == "collect":
+            out.append(run_episode(job["collect"], job["seed"], i, True, env_seed=env_seed))
+            continue
+        if job["checkpoint"] not in _AGENTS:
+            _load_agent(job["checkpoint"])
+        agent, lam = _AGENTS[job["checkpoint"]]
+        out.append(
+            run_agent_episode(agent, lam, job["env"], env_seed, job["behaviour"], job["noise"], job["seed"])
+        )
+    return out
+
+
+def collect_heldout(
+    plan: dict[str, Any], args: argparse.Namespace, progress: bool
+) -> list[list[dict[str, Any]]]:
+    """Episodes on evaluation seeds ``0, 1, ...`` of ``--seed-bank`` until there are ``--episodes``
+    and ``--min-collisions`` collisions, or ``--max-episodes``. Episodes run in waves; the stop
+    rule is applied in seed order, so the result does not depend on ``--workers``."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from wmrmoe_ray.eval.seeds import eval_seeds
+
+    seeds = eval_seeds(args.max_episodes, args.seed_bank)
+    job = {
+        "behaviour": args.behaviour,
+        "checkpoint": plan["checkpoint"],
+        "collect": plan["collect"],
+        "env": {**plan["env"], "density": args.density},
+        "noise": args.noise,
+        "seed": args.seed,
+        "seeds": seeds,
+    }
+    workers = args.workers
+    episodes: list[list[dict[str, Any]]] = []
+    collisions, nxt = 0, 0
+
+    def enough() -> bool:
+        return len(episodes) >= args.episodes and collisions >= args.min_collisions
+
+    bar = tqdm(total=args.max_episodes, desc="collect heldout episodes", disable=not progress)
+    pool = ProcessPoolExecutor(workers) if workers > 1 else None
+    try:
+        while nxt < len(seeds) and not enough():
+            wave = list(range(nxt, min(nxt + 2 * workers, len(seeds))))
+            nxt += len(wave)
+            chunks = [{**job, "indices": wave[w::workers]} for w in range(workers) if wave[w::workers]]
+            results = list(pool.map(_heldout_job, chunks)) if pool else [_heldout_job(c) for c in chunks]
+            ordered = sorted(
+                (i, ep)
+                for c, eps in zip(chunks, results, strict=True)
+                for i, ep in zip(c["indices"], eps, strict=True)
+            )
+            for _, ep in ordered:
+                if enough():
+                    break
+                episodes.append(ep)
+                collisions += int(ep[-1]["crashed"])
+                bar.update(1)
+                bar.set_postfix(collisions=collisions)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown()
+    return episodes
+
+
+def evaluate_policy(
+    wm: Any,
+    episodes: list[dict[str, np.ndarray]],
+    horizon: int,
+    gamma_c: float,
+    window: int,
+    args: argparse.Namespace,
+    env_cfg: Any,
+) -> dict[str, Any]:
+    """Checkpoint-mode figures (module docstring) for the world model and the reference."""
+    t0 = time.perf_counter()
+    pr = predict_heldout(
+        wm,
+        episodes,
+        horizon,
+        gamma_c,
+        args.samples,
+        args.eval_stride,
+        args.seed,
+        env_cfg,
+        not args.no_progress,
+        window,
+    )
+    real, label = pr["real"]["dc"], pr["real"]["collision_window"]
+    out: dict[str, Any] = {
+        "start_points": int(real.size),
+        "pre_collision_start_points": int(label.sum()),
+        "real_discounted_cost_mean": float(real.mean()),
+    }
+    figures: dict[str, Any] = {}
+    for name in ("world_model", "constant_velocity"):
+        pred = pr[name]["dc"]
+        out[name] = risk_figures(pred, real, label)
+        figures[f"{name}/auroc_collision_window"] = lambda idx, p=pred: auroc(p[idx], label[idx])
+        figures[f"{name}/pre_collision_ratio"] = lambda idx, p=pred: pre_collision_cost(
+            p[idx], real[idx], label[idx]
+        )["ratio"]
+        figures[f"{name}/spearman"] = lambda idx, p=pred: spearman(p[idx], real[idx])
+    out["world_model"]["auroc_collision_window_by_termination"] = auroc(
+        pr["world_model"]["termination"], label
+    )
+    out["bootstrap_95"] = bootstrap_intervals(pr["episode"]["index"], figures, args.bootstrap, args.seed)
+    out["eval_wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def markdown_policy(results: dict[str, Any]) -> str:
+    ev, data = results["evaluation"], results["data"]
+    w, tg = results["collision_window"], results["targets"]
+    ci = ev.get("bootstrap_95", {})
+
+    def f(x: Any) -> str:
+        return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
+
+    def cell(m: dict[str, Any], key: str, name: str, figure: str, target: float | None = None) -> str:
+        lo_hi = ci.get(f"{key}/{figure}")
+        text = f(m[name]) + (f" [{lo_hi[0]:.3f}, {lo_hi[1]:.3f}]" if lo_hi else "")
+        if target is not None:
+            ok = isinstance(m[name], float) and m[name] >= target
+            text += " **pass**" if ok else " **fail**"
+        return text
+
+    lines = [
+        "# World-model check of a checkpoint",
+        "",
+        f"Checkpoint `{results['checkpoint']}`; open-loop H = {results['horizon']} "
+        f"({results['horizon_source']}), "
+        f"gamma_c = {results['gamma_c']}, {results['samples']} latent samples per start point. Held-out: "
+        f"{data['heldout']['episodes']} episodes on evaluation seeds (bank {data['seed_bank']}), "
+        f"{data['density']} density, behaviour `{data['behaviour']}` with noise {data['noise']}: "
+        f"**collisions: {data['heldout']['collisions']}** (wanted >= {data['min_collisions']}"
+        + ("" if data["min_collisions_reached"] else f"; NOT reached within {data['max_episodes']} episodes")
+        + f"), {data['heldout']['road_departures']} road departures, {data['heldout']['steps']} steps.",
+        "",
+        f"{ev['start_points']} start points, {ev['pre_collision_start_points']} of them within {w} steps "
+        "before a collision (pre-collision).",
+        "",
+        f"| predictor | AUROC, collision within {w} steps | pre-collision predicted H-step cost "
+        "| pre-collision realised H-step cost | ratio predicted / realised | Spearman, H-step cost |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, key in (("checkpoint world model", "world_model"), ("constant velocity", "constant_velocity")):
+        m = ev[key]
+        cells = [
+            cell(m, key, "auroc_collision_window", "auroc_collision_window", tg["auroc"]),
+            f(m["pre_collision_predicted_cost"]),
+            f(m["pre_collision_realised_cost"]),
+            cell(m, key, "pre_collision_ratio", "pre_collision_ratio", tg["pre_collision_ratio"]),
+            cell(m, key, "spearman", "spearman"),
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    met = results["targets_met"]
+    lines += [
+        "",
+        "Brackets: 95 % bootstrap intervals over held-out episodes." if ci else "",
+        "",
+        f"Targets (world model): AUROC >= {tg['auroc']} ({'pass' if met['auroc'] else 'fail'}), "
+        f"ratio >= {tg['pre_collision_ratio']} ({'pass' if met['pre_collision_ratio'] else 'fail'}). "
+        f"Other start points: predicted {f(ev['world_model']['other_predicted_cost'])}, "
+        f"realised {f(ev['world_model']['other_realised_cost'])} mean H-step cost.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def run_policy(args: argparse.Namespace) -> dict[str, Any]:
+    """Checkpoint mode: held-out episodes, then the checkpoint's world model judged on them."""
+    import torch
+
+    from wmrmoe_ray.core.strict_config import to_dict
+    from wmrmoe_ray.offline.collect import write_episodes
+
+    plan = prepare_policy(args)
+    out: Path = plan["out"]
+    t_start = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        eps = collect_heldout(plan, args, not args.no_progress)
+        collect_wall = time.perf_counter() - t_start
+        out.mkdir(parents=True, exist_ok=True)
+        write_episodes(out / "heldout.parquet", eps)
+        heldout = episodes_from_table(out / "heldout.parquet")
+        stats = episode_stats(heldout)
+        if stats["collisions"] < args.min_collisions:
+            print(
+                f"wm-check: note: {stats['collisions']} collisions in {stats['episodes']} episodes "
+                f"(--max-episodes), fewer than --min-collisions {args.min_collisions}.",
+                file=sys.stderr,
+            )
+        wm = plan["agent"].parts.world_model
+        evaluation = evaluate_policy(
+            wm, heldout, plan["horizon"], plan["gamma_c"], args.collision_window, args, plan["env_cfg"]
+        )
+    finally:
+        torch.set_num_threads(threads)
+    method = plan["method"]
+    results = {
+        "command": "wmrmoe wm-check --policy",
+        "mode": "policy",
+        "argv": list(sys.argv),
+        "args": vars(args),
+        "checkpoint": plan["checkpoint"],
+        "horizon": plan["horizon"],
+        "horizon_source": "checkpoint planner" if args.horizon is None else "--horizon",
+        "gamma_c": plan["gamma_c"],
+        "collision_window": args.collision_window,
+        "samples": args.samples,
+        "threads": args.threads,
+        "targets": POLICY_TARGETS,
+        "targets_met": policy_targets_met(evaluation["world_model"]),
+        "data": {
+            "dir": str(out),
+            "heldout": stats,
+            "behaviour": args.behaviour,
+            "noise": args.noise,
+            "density": args.density,
+            "seed_bank": args.seed_bank,
+            "seeds": [int(eps[0][0]["episode"]), int(eps[-1][0]["episode"])] if eps else [],
+            "min_collisions": args.min_collisions,
+            "min_collisions_reached": stats["collisions"] >= args.min_collisions,
+            "max_episodes": args.max_episodes,
+            "collect_wall_s": collect_wall,
+        },
+        "evaluation": evaluation,
+        "world_model_config": to_dict(method.world_model),
+        "planner": {
+            "horizon": method.planner.horizon,
+            "gamma_c": method.planner.gamma_c,
+            "cost_budget": method.planner.cost_budget,
+        },
+        "lagrange_lambda": plan["lagrange_lambda"],
+        "checkpoint_env_config": plan["checkpoint_env"],
+        "env_config": to_dict(plan["env_cfg"]),
+        "collect_config": None if plan["collect"] is None else to_dict(plan["collect"]),
+        "parameters": int(sum(p.numel() for p in wm.parameters())),
+        "host": {
+            "machine": platform.machine(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+        },
+        "wall_s": time.perf_counter() - t_start,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
+    (out / "results.md").write_text(markdown_policy(results))
+    return results
+
+
 # -- entry point ------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
@@ -517,6 +1125,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.offline.collect import collect, write_episodes
 
+    if args.policy is not None:
+        return run_policy(args)
     plan = prepare(args)
     out: Path = plan["out"]
     progress = not args.no_progress
@@ -632,11 +1242,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         results = run(args)
-    except (UsageError, ConfigError) as exc:
+    except (UsageError, ConfigError) as exc:  # every check runs before any work
         print(f"wmrmoe wm-check: error: {exc}", file=sys.stderr)
         return 2
-    print(markdown(results))
-    print(f"results in {args.out}/ (results.json, results.md, world_model.pt)")
+    policy_mode = results.get("mode") == "policy"
+    print(markdown_policy(results) if policy_mode else markdown(results))
+    files = POLICY_RESULT_FILES if policy_mode else RESULT_FILES
+    print(f"results in {args.out}/ ({', '.join(files)})")
     return 0
 
 
