@@ -29,6 +29,8 @@ def run_cli(*args):
         (["--set", "reward.w_c=-1"], r"reward\.w_c=-1\.0 is out of range"),
         (["--policy-option", "v0=-3"], r"rule\.v0"),
         (["--address", "127.0.0.1:1"], "cannot reach a Ray cluster at 127.0.0.1:1"),
+        (["--safety-layer", "rule"], "--safety-layer applies to trained checkpoints"),
+        (["--safety-layer", "shield"], None),  # argparse: not a choice
     ],
 )
 def test_bad_input_fails_fast_with_a_clear_message(tmp_path, args, message, capsys):
@@ -42,6 +44,11 @@ def test_bad_input_fails_fast_with_a_clear_message(tmp_path, args, message, caps
         if k not in args:
             argv += [k, v]
     argv += args
+    if message is None:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+        return
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err
@@ -156,3 +163,37 @@ def test_env_is_registered_inside_ray_workers(ray_local):
         return obs.shape, env.step(env.action_space.sample())[-1]["cost"] >= 0
 
     assert ray_local.get(make_and_step.remote()) == ((30,), True)
+
+
+def test_the_safety_layer_option_reaches_a_checkpoint_and_labels_its_rows(tmp_path):
+    from wmrmoe_ray.cli import build_parser, prepare_eval
+
+    from .conftest import write_debug_checkpoint
+
+    (tmp_path / "run").mkdir()
+    ckpt = write_debug_checkpoint(tmp_path / "run", 0.0, {})
+    for layer, label in [("rule", "+rule-safety-layer"), ("off", "+no-safety-layer")]:
+        args = build_parser().parse_args(
+            [
+                "eval",
+                "--policy",
+                str(ckpt),
+                "--episodes",
+                "1",
+                "--out",
+                str(tmp_path / layer),
+                "--safety-layer",
+                layer,
+            ]
+        )
+        spec = prepare_eval(args)["policy"]
+        assert spec.options == {"safety": {"layer": layer}} and spec.label.endswith(label)
+        assert spec.build_batch(prepare_eval(args)["configs"][0]).cfg.safety.layer == layer
+    args = build_parser().parse_args(
+        ["eval", "--policy", str(ckpt), "--episodes", "1", "--out", str(tmp_path / "x")]
+    )
+    spec = prepare_eval(args)["policy"]
+    assert (
+        spec.label == "wm-rmoe:run"
+        and spec.build_batch(prepare_eval(args)["configs"][0]).cfg.safety.layer == "off"
+    )
