@@ -62,7 +62,9 @@ class PolicySpec:
         path = os.path.normpath(self.path)
         if os.path.basename(path) == "checkpoint":  # <run dir>/checkpoint: name it by the run
             path = os.path.dirname(path)
-        return f"wm-rmoe:{os.path.basename(path)}"
+        layer = (self.options.get("safety") or {}).get("layer") if isinstance(self.options, dict) else None
+        suffix = {"rule": "+rule-safety-layer", "off": "+no-safety-layer"}.get(str(layer), "")
+        return f"wm-rmoe:{os.path.basename(path)}{suffix}"
 
     def build(self, env_cfg: CMDPConfig) -> Policy:
         if self.name == "checkpoint":
@@ -196,3 +198,13 @@ class RandomPolicy:
 
 register_builder("idm-mobil", RulePolicy)
 register_builder("random", RandomPolicy)
+
+
+def _oracle_ccem(env_cfg: CMDPConfig, options: dict[str, Any]) -> Policy:
+    """GMM-CCEM planning on the true simulator (a diagnostic bound; eval/oracle.py, docs/ORACLE.md)."""
+    from wmrmoe_ray.eval.oracle import OracleCCEMPolicy
+
+    return OracleCCEMPolicy(env_cfg, options)
+
+
+register_builder("oracle-ccem", _oracle_ccem)
