@@ -71,6 +71,29 @@ def test_compiles_and_reports_namespaced_metrics(trained):
     assert 0.0 < util <= last["wmrmoe/sampling_utilisation"] + 1e-9, last
 
 
+def test_the_dual_step_can_read_the_cost_critic_on_the_episodes_first_states(ray_local):
+    algo = build(
+        {
+            "lagrange": {"init": 0.5, "lr": 1.0},
+            "world_model": {"batch_size": 4},
+            "training": {
+                "prefill_steps": 8,
+                "planner_start_steps": 8,
+                "router_start_steps": 8,
+                "lagrange_source": "episode_starts",
+            },
+        }
+    )
+    try:
+        learner = [algo.train() for _ in range(2)][-1]["learners"]["default_policy"]
+    finally:
+        algo.stop()
+    # J_c(pi) = mean cost value on the replayed is_first states: what the dual step used
+    assert "critic/cost_value_episode_start" in learner, sorted(learner)
+    assert learner["lagrange/cost_estimate"] == pytest.approx(learner["critic/cost_value_episode_start"])
+    assert learner["critic/cost_value_episode_start"] != pytest.approx(learner["critic/cost_value_start"])
+
+
 def test_runner_weights_and_lambda_equal_the_learners(trained):
     algo, _ = trained
     learner_state = learner_module(algo).get_state()

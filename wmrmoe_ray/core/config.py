@@ -63,7 +63,11 @@ class TrainingConfig:
     prefill_aggressive_headway: float = 0.4  # [s] its time headway
     planner_start_steps: int = 10_000  # env steps before the planner acts (world model warm by then)
     explore_noise: float = 0.0  # std of Gaussian noise on the planned action while training
-    lagrange_source: Literal["critic", "episodes"] = "critic"  # J_c of the dual step (lagrange.py)
+    # J_c of the dual step (lagrange.py): "critic" the cost critic's mean value on the imagination
+    # start states (the paper's E[v_c(s_k)] over replayed states), "episode_starts" its mean value
+    # on the replayed episodes' first states (J_c of the actor from the initial-state distribution),
+    # "episodes" the real episodes' discounted cost (of what was executed)
+    lagrange_source: Literal["critic", "episode_starts", "episodes"] = "critic"
     lagrange_every: int = 1  # learner updates per dual step on lambda
     target_every: int = 1  # learner updates per EMA step of the slow critics
     router_start_steps: int = 10_000  # env steps before router distillation (needs planner traces)

@@ -121,7 +121,17 @@ class WMRMoETorchLearner(TorchLearner):
         traj = mod.expert.imagine(mod.world_model, imag_start)
         critic_loss, actor_loss, expert_metrics = mod.expert.losses(traj, mod.lagrange_lambda)
         metrics |= expert_metrics
-        self._cost_estimate[module_id] = expert_metrics["critic/cost_value_start"]
+        if cfg.training.lagrange_source == "episode_starts":
+            # J_c(pi) = E_{s_0}[V_c(s_0)]: the cost critic on the replayed episodes' first states
+            first = batch["is_first"].reshape(-1).bool()
+            if bool(first.any()):
+                with torch.no_grad():
+                    feat0 = mod.world_model.features({k: v[first] for k, v in start.items()})
+                    j_c = float(mod.expert.values(feat0)[1].mean())
+                self._cost_estimate[module_id] = j_c
+                metrics["critic/cost_value_episode_start"] = j_c
+        else:
+            self._cost_estimate[module_id] = expert_metrics["critic/cost_value_start"]
 
         # Router distillation on the replayed steps where the planner acted.
         total = wm_loss + critic_loss + actor_loss
