@@ -66,13 +66,17 @@ def _pipelined(group: Any, seconds: float, runner_ids: list[int] | None = None) 
     """Pipelined sampling on ``group`` (or only ``runner_ids``) for ``seconds``: each runner is asked
     for its next fragment as soon as one returns. The rate is the sum over runners of (steps
     returned / time from the start to its last return); fragments still in flight at the end are
-    drained uncounted, so they neither count nor stretch the clock."""
+    drained uncounted, so they neither count nor stretch the clock. A phase lasts ``seconds`` and
+    at least until every asked runner has returned one fragment (on a loaded machine a short phase
+    could otherwise end with a runner that has returned nothing, and no rate for it)."""
     from wmrmoe_ray.rllib.algorithm import fetch_first_ready
 
     per: dict[int, list[float]] = {}  # runner id -> [steps, time of its last return]
     steps, act, busy, rss = 0, 0.0, 0.0, 0.0
+    asked = len(runner_ids) if runner_ids is not None else len(group.healthy_env_runner_ids())
     t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    cap = 10.0 * seconds + 120.0  # a runner that never returns ends the phase here
+    while (elapsed := time.perf_counter() - t0) < seconds or (len(per) < asked and elapsed < cap):
         for rid, (dt, n, a, r) in fetch_first_ready(group, _fragment, "bench", runner_ids=runner_ids):
             steps, act, busy, rss = steps + n, act + a, busy + dt, max(rss, r)
             got = per.setdefault(rid, [0.0, 0.0])
