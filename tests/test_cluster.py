@@ -115,10 +115,11 @@ def cluster(tmp_path_factory):
     shutil.rmtree(worker_tmp, ignore_errors=True)
 
 
-def _wait_for_job_agent(ray, dash, timeout_s=120.0):
+def _wait_for_job_agent(ray, dash, timeout_s=300.0):
     """Until the head's job agent takes a submission: the dashboard answers before its agent has
     registered, and a submission then fails with "No available agent to submit job, please try
-    again later" (seen once in a clean-clone CI run)."""
+    again later" (seen once in a clean-clone CI run; on a loaded 2-core machine the agent took over
+    120 s to register)."""
     deadline = time.time() + timeout_s
     while True:
         proc = ray("job", "submit", "--address", f"http://127.0.0.1:{dash}", "--", "true", check=False)
