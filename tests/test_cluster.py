@@ -78,12 +78,34 @@ def cluster(tmp_path_factory):
             [str(BIN / "ray"), *args], env=env, capture_output=True, text=True, check=check, timeout=180, **kw
         )
 
+    def agent_ports():
+        # the agents' ports too: their defaults (e.g. the job agent's 52365) are taken by any other
+        # Ray on the machine (a training run's embedded one), and the job server then has no agent
+        return [
+            f"--dashboard-agent-listen-port={free_port()}",
+            f"--dashboard-agent-grpc-port={free_port()}",
+            f"--metrics-export-port={free_port()}",
+            f"--runtime-env-agent-port={free_port()}",
+        ]
+
     # every node has its own temp dir, so that teardown stops these nodes only (_stop_nodes)
     head_tmp = tempfile.mkdtemp(prefix="rh", dir="/tmp")
+    worker_tmp = tempfile.mkdtemp(prefix="rw", dir="/tmp")
+    try:
+        yield from _start_cluster(ray, env, gcs, dash, home, head_tmp, worker_tmp, agent_ports)
+    finally:  # also when the setup fails: no nodes are left running
+        _stop_nodes(head_tmp, worker_tmp)
+        shutil.rmtree(head_tmp, ignore_errors=True)
+        shutil.rmtree(worker_tmp, ignore_errors=True)
+
+
+def _start_cluster(ray, env, gcs, dash, home, head_tmp, worker_tmp, agent_ports):
     ray("get-auth-token", "--generate")
     ray(
         "start",
         "--head",
+        *agent_ports(),
+        f"--ray-client-server-port={free_port()}",
         f"--port={gcs}",
         "--num-cpus=2",
         '--resources={"rollout": 1}',
@@ -96,10 +118,10 @@ def cluster(tmp_path_factory):
     # The worker node gets its own (short: unix socket paths) temp dir, as a second machine would
     # have: nodes that share one also share runtime_resources/, and each node's runtime-env agent
     # re-extracts `--working-dir` packages there, deleting the copy a job on the other node runs in.
-    worker_tmp = tempfile.mkdtemp(prefix="rw", dir="/tmp")
     ray(
         "start",
         f"--address=127.0.0.1:{gcs}",
+        *agent_ports(),
         "--num-cpus=1",
         '--resources={"rollout": 1}',
         "--node-ip-address=127.0.0.1",
@@ -110,9 +132,6 @@ def cluster(tmp_path_factory):
         time.sleep(2)
     _wait_for_job_agent(ray, dash)
     yield {"env": env, "gcs": gcs, "dash": dash, "ray": ray, "home": home}
-    _stop_nodes(head_tmp, worker_tmp)
-    shutil.rmtree(head_tmp, ignore_errors=True)
-    shutil.rmtree(worker_tmp, ignore_errors=True)
 
 
 def _wait_for_job_agent(ray, dash, timeout_s=300.0):
