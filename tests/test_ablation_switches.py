@@ -2,6 +2,8 @@
 component must not act at all, so each test fails if it still does; the same test with the switch
 on checks that the spy would have seen it."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -117,38 +119,31 @@ def test_without_the_rl_expert_the_actor_never_acts(monkeypatch, on):
 def test_without_the_memory_expert_the_previous_gmm_is_not_used(on):
     results = _plans({"use_memory_expert": on}, steps=3)
     labels = torch.stack([r.trace.candidate_expert for r in results[1:]])
-    # the plans after the first with the memory replaced by a different, valid GMM
+    # one decision from the first decision's memory, and from a different, valid GMM in its place
     cfg = MethodConfig.from_preset("debug", {"planner": {"use_memory_expert": on}})
     torch.manual_seed(0)
     parts = build_parts(cfg)
     state = parts.world_model.initial_state(2)
-    kw = dict(actor=parts.expert.actor, rule=parts.rule, router=parts.router, critic=parts.expert.values)
-    other = _plans({"use_memory_expert": on}, steps=1, batch=2)[0].memory
-    shifted = type(other)(
-        type(other.gmm)(other.gmm.weights, other.gmm.means.flip(-1) * 0.5, other.gmm.variances),
-        other.uncertainty,
-        other.valid,
-        other.horizon,
-        other.action_dim,
+
+    def decide(memory):
+        return plan(
+            parts.world_model,
+            state,
+            _obs(2),
+            cfg.planner,
+            generator=torch.Generator().manual_seed(1),
+            memory=memory,
+            actor=parts.expert.actor,
+            rule=parts.rule,
+            router=parts.router,
+            critic=parts.expert.values,
+        )
+
+    mem = results[0].memory
+    shifted = dataclasses.replace(
+        mem, gmm=type(mem.gmm)(mem.gmm.weights, mem.gmm.means.flip(-1) * 0.5, mem.gmm.variances)
     )
-    a = plan(
-        parts.world_model,
-        state,
-        _obs(2),
-        cfg.planner,
-        generator=torch.Generator().manual_seed(1),
-        memory=results[0].memory,
-        **kw,
-    )
-    b = plan(
-        parts.world_model,
-        state,
-        _obs(2),
-        cfg.planner,
-        generator=torch.Generator().manual_seed(1),
-        memory=shifted,
-        **kw,
-    )
+    a, b = decide(mem), decide(shifted)
     same = torch.equal(a.trace.plan, b.trace.plan)
     if on:
         assert bool((labels == MEMORY).any()) and not same

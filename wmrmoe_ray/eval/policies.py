@@ -62,7 +62,7 @@ class PolicySpec:
         path = os.path.normpath(self.path)
         if os.path.basename(path) == "checkpoint":  # <run dir>/checkpoint: name it by the run
             path = os.path.dirname(path)
-        layer = (self.options.get("safety") or {}).get("layer") if isinstance(self.options, dict) else None
+        layer = (self.options.get("safety") or {}).get("layer")
         suffix = {"rule": "+rule-safety-layer", "off": "+no-safety-layer"}.get(str(layer), "")
         return f"wm-rmoe:{os.path.basename(path)}{suffix}"
 

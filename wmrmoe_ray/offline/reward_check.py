@@ -26,11 +26,15 @@ SPEED_BINS = ((0.0, 20.0), (20.0, 25.0), (25.0, 28.0), (28.0, 30.0), (30.0, 32.0
 def reward_by_speed(
     policy: str, data: str, horizon: int = 15, stride: int = 3, samples: int = 8, seed: int = 0
 ) -> list[dict[str, Any]]:
-    """One row per speed bin: start points, mean predicted and realised ``horizon``-step reward."""
-    import pyarrow.parquet as pq
+    """One row per speed bin: start points, mean predicted and realised ``horizon``-step reward.
 
+    The filtering and the open-loop imagination are ``wm-check``'s (``wm.observe``,
+    ``wm.rollout``, :func:`~wmrmoe_ray.core.returns.discounted_sum` with ``gamma = 1``)."""
     from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, EGO_FEATURES
+    from wmrmoe_ray.core.protocols import expand_state
+    from wmrmoe_ray.core.returns import discounted_sum
     from wmrmoe_ray.eval.checkpoint_policy import build_agent, resolve_checkpoint_dir
+    from wmrmoe_ray.offline.wm_check import episodes_from_table
     from wmrmoe_ray.rllib.policy_file import load_policy_payload
 
     agent, _, _ = build_agent(load_policy_payload(resolve_checkpoint_dir(policy)))
@@ -38,32 +42,28 @@ def reward_by_speed(
     vx = EGO_FEATURES.index("vx")
     off, scale = (float(a[vx]) for a in DEFAULT_LAYOUT.offsets_scales())
     gen = torch.Generator().manual_seed(seed)
-    table = pq.read_table(data).to_pandas()
-    points: list[tuple[float, float, float]] = []
+    points: list[np.ndarray] = []
     with torch.no_grad():
-        for _, ep in table.groupby("episode"):
-            ep = ep.sort_values("t")
-            obs = torch.tensor(np.stack(ep["obs"].to_numpy()), dtype=torch.float32)
-            act = torch.tensor(np.stack(ep["action"].to_numpy()), dtype=torch.float32)
-            prev = torch.tensor(np.stack(ep["prev_action"].to_numpy()), dtype=torch.float32)
-            first = torch.tensor(ep["is_first"].to_numpy().astype(bool))
-            reward = ep["reward"].to_numpy(dtype=np.float64)
-            state, posts = wm.initial_state(1), []
-            for i in range(len(ep)):
-                state, _ = wm.obs_step(
-                    state, prev[i : i + 1], obs[i : i + 1], first[i : i + 1], generator=gen
-                )
-                posts.append(state)
-            for i in range(0, len(ep) - horizon - 1, stride):
-                s = {k: v.repeat(samples, *[1] * (v.dim() - 1)) for k, v in posts[i].items()}
-                pred, alive = torch.zeros(samples), torch.ones(samples)
-                for k in range(horizon):
-                    s = wm.img_step(s, act[i + k].expand(samples, -1), gen)
-                    p = wm.predict(wm.features(s))
-                    pred, alive = pred + alive * p.reward, alive * p.cont
-                speed = float(obs[i, vx]) * scale + off
-                points.append((speed, float(pred.mean()), float(reward[i + 1 : i + 1 + horizon].sum())))
-    a = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        for ep in episodes_from_table(data):
+            ts = torch.arange(0, max(len(ep["obs"]) - horizon - 1, 0), stride)
+            if len(ts) == 0:
+                continue
+            posts, _ = wm.observe(
+                torch.as_tensor(ep["obs"])[None],
+                torch.as_tensor(ep["prev_action"])[None],
+                torch.as_tensor(ep["is_first"])[None],
+                generator=gen,
+            )
+            state = expand_state({k: v[0, ts] for k, v in posts.items()}, samples)
+            windows = torch.as_tensor(ep["action"])[ts[:, None] + torch.arange(horizon)]  # (n, H, A)
+            roll = wm.rollout(state, windows.repeat_interleave(samples, dim=0), generator=gen)
+            pred = wm.predict(wm.features(roll))
+            predicted = discounted_sum(pred.reward, pred.cont, 1.0).reshape(len(ts), samples).mean(1)
+            reward = np.asarray(ep["reward"], dtype=np.float64)
+            realised = [reward[t + 1 : t + 1 + horizon].sum() for t in ts.tolist()]
+            speed = ep["obs"][ts.numpy(), vx] * scale + off
+            points.append(np.stack([speed, predicted.numpy(), realised], 1))
+    a = np.concatenate(points).astype(np.float64) if points else np.zeros((0, 3))
     out = []
     for lo, hi in SPEED_BINS:
         m = (a[:, 0] >= lo) & (a[:, 0] < hi)
