@@ -1,6 +1,7 @@
 """RLlib adapters: compilation, weight and lambda sync, save/load, resume (debug preset)."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -194,6 +195,22 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
     assert [r["worker_index"] for r in placement[-1]["env_runners"]] == [1]
     assert placement[-1]["env_runners"][0]["pid"] != placement[0]["env_runners"][0]["pid"]
     assert "env runner(s) on 1 of 1 node(s)" in second.stderr
+    # the two newest checkpoints are kept (60 and 100 steps); a save cut between its renames (the
+    # rows of 100 steps written, the 60-step one renamed to checkpoint.prev, checkpoint.tmp not
+    # yet renamed) resumes from checkpoint.prev, and the rows trained after it are dropped and
+    # trained again: no duplicate, no gap
+    prev, tmp = out / "checkpoint.prev", out / "checkpoint.tmp"
+    assert (out / "checkpoint").is_dir() and prev.is_dir()
+    shutil.rmtree(out / "checkpoint")
+    tmp.mkdir()
+    third = subprocess.run(
+        [sys.executable, *common, "--stop-env-steps", "120", "--resume"], capture_output=True, text=True
+    )
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "resuming from the one before it" in third.stderr and "dropped" in third.stderr
+    rows3 = pq.read_table(out / "results.parquet").to_pylist()
+    assert [r["iteration"] for r in rows3] == list(range(1, len(rows3) + 1))
+    assert rows3[-1]["env_steps"] == 120
     # bad resume input is refused before Ray starts
     bad = subprocess.run(
         [sys.executable, *common[:-4], "--stop-env-steps", "120", "--resume", "--set", "planner.horizon=4"],
@@ -384,3 +401,130 @@ def test_envs_of_one_runner_plan_in_one_batched_call(ray_local):
         assert all(len(p) == n and p.all() for p, n in zip(planned, lengths, strict=True))
     finally:
         algo.stop()
+
+
+def test_a_crash_between_the_renames_of_a_save_leaves_a_checkpoint(tmp_path, monkeypatch):
+    """save_checkpoint cut after the newest was renamed away: resume_checkpoint finds the previous."""
+    from pathlib import Path
+
+    from wmrmoe_ray import training
+
+    class FakeAlgo:
+        n = 0
+
+        def save_to_path(self, path):
+            FakeAlgo.n += 1
+            Path(path).mkdir(parents=True)
+            (Path(path) / "marker").write_text(str(FakeAlgo.n))
+
+    def check(ckpt):
+        if not (ckpt / "marker").is_file():
+            raise training.UsageError(f"--resume: no checkpoint at {ckpt}")
+
+    monkeypatch.setattr(training, "_check_checkpoint", check)
+    ckpt = tmp_path / "checkpoint"
+    for _ in range(3):
+        training.save_checkpoint(FakeAlgo(), ckpt)
+    prev = tmp_path / "checkpoint.prev"
+    assert (ckpt / "marker").read_text() == "3" and (prev / "marker").read_text() == "2"
+    real_rename = Path.rename
+
+    def cut(self, target):  # the crash: the second rename (tmp -> checkpoint) never happens
+        if self.name == "checkpoint.tmp":
+            raise KeyboardInterrupt
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", cut)
+    with pytest.raises(KeyboardInterrupt):
+        training.save_checkpoint(FakeAlgo(), ckpt)
+    assert not ckpt.exists()
+    chosen = training.resume_checkpoint(ckpt)
+    assert chosen == prev and (chosen / "marker").read_text() == "3"
+    monkeypatch.setattr(Path, "rename", real_rename)
+    training.save_checkpoint(FakeAlgo(), ckpt)  # the next save recovers the rotation
+    assert (ckpt / "marker").read_text() == "5" and (prev / "marker").read_text() == "3"
+    shutil.rmtree(ckpt)
+    shutil.rmtree(prev)
+    with pytest.raises(training.UsageError, match="no checkpoint"):
+        training.resume_checkpoint(ckpt)
+
+
+def test_rows_after_the_checkpoint_are_dropped_on_resume():
+    from wmrmoe_ray.training import rows_up_to
+
+    rows = [{"iteration": float(i)} for i in range(1, 6)]
+    kept, dropped = rows_up_to(rows, 3)
+    assert [r["iteration"] for r in kept] == [1.0, 2.0, 3.0] and dropped == 2
+    assert rows_up_to(rows, 5) == (rows, 0)
+
+
+def _train_until_iterations(out, extra, iterations, sigint_ignored):
+    """Start ``wmrmoe train`` (debug preset) and read its progress until ``iterations`` lines."""
+    import signal
+
+    cmd = [
+        sys.executable,
+        "-m",
+        "wmrmoe_ray.cli",
+        "train",
+        "--preset",
+        "debug",
+        "--num-env-runners",
+        "1",
+        "--rollout-fragment-length",
+        "20",
+        "--env-set",
+        "vehicles_count=6",
+        "--env-set",
+        "duration=3.0",
+        "--stop-env-steps",
+        "100000",
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+    def ignore_sigint():  # what a background start (`nohup ... &`) leaves the process with
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    proc = subprocess.Popen(
+        cmd,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=ignore_sigint if sigint_ignored else None,
+    )
+    seen, lines = 0, []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith("iter "):
+            seen += 1
+            if seen >= iterations:
+                return proc, lines
+    raise AssertionError("training ended early:\n" + "".join(lines[-40:]))
+
+
+def test_sigterm_and_an_ignored_sigint_end_training_with_a_checkpoint(tmp_path):
+    import signal
+
+    out = tmp_path / "run"
+    proc, _ = _train_until_iterations(out, [], 2, sigint_ignored=True)
+    try:
+        proc.send_signal(signal.SIGINT)  # reaches the run although the start left SIGINT ignored
+        assert proc.wait(timeout=120) == 130
+    finally:
+        proc.kill()  # no-op once it has exited; ends a run that ignored the signal
+    rest = proc.stderr.read()
+    assert "interrupted; checkpoint and results saved" in rest
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    policy = torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)
+    assert len(rows) >= 2 and policy["state_dict"]
+    proc, _ = _train_until_iterations(out, ["--resume"], 1, sigint_ignored=False)
+    try:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 130
+    finally:
+        proc.kill()
+    rows2 = pq.read_table(out / "results.parquet").to_pylist()
+    assert len(rows2) > len(rows)
+    assert [r["iteration"] for r in rows2] == list(range(1, len(rows2) + 1))

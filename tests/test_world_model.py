@@ -281,3 +281,74 @@ def test_cost_unweighting_recovers_the_expected_cost():
     assert calibrated == pytest.approx(0.5018, rel=0.05)
     off = RSSMWorldModel(dataclasses.replace(cfg, cost_unweight=False))
     assert off._cost_shift is None
+
+
+# -- open-loop head loss (world_model.open_loop_*) --------------------------------------------------
+OPEN = dataclasses.replace(TINY, seq_len=20, open_loop_horizon=5, open_loop_stride=4)
+
+
+def _open_batch():
+    # T = 20, K = 5, stride 4: starts 0, 4, 8, 12; windows t+1..t+5 = 1-5, 5-9, 9-13, 13-17
+    batch = make_batch(b=2, t=20, seed=3)
+    batch["is_first"][:] = False
+    batch["is_first"][:, 0] = True
+    batch["is_first"][0, 6] = True  # sequence 0: a new episode at 6
+    return batch
+
+
+def test_open_loop_loss_is_off_by_default_and_adds_its_weighted_term():
+    batch = _open_batch()
+    wm = model(cfg=OPEN)
+    wm.cfg = TINY
+    torch.manual_seed(1)
+    off, m_off, _ = wm.loss(batch)
+    assert "wm/open_loop" not in m_off
+    wm.cfg = dataclasses.replace(OPEN, open_loop_weight=0.5)
+    torch.manual_seed(1)
+    on, m_on, _ = wm.loss(batch)
+    assert m_on["wm/open_loop"] > 0
+    assert (on - off).item() == pytest.approx(0.5 * m_on["wm/open_loop"], rel=1e-4)
+
+
+def test_open_loop_targets_stop_at_the_next_episode():
+    batch = _open_batch()
+    wm = model(cfg=OPEN)
+    with torch.no_grad():  # a confident reward head: a changed target changes its cross-entropy
+        wm.reward_head.out.weight.zero_()
+        wm.reward_head.out.bias.zero_()
+        wm.reward_head.out.bias[OPEN.bins // 2] = 10.0
+
+    def open_loss(b):
+        torch.manual_seed(1)
+        posts, _ = wm.observe(b["obs"], b["prev_action"], b["is_first"])
+        torch.manual_seed(2)
+        return wm._open_loop_loss(posts, b).item()
+
+    base = open_loss(batch)
+    # step 7 of sequence 0 lies only in the window 5-9, after the new episode at 6: not scored
+    masked = {k: v.clone() for k, v in batch.items()}
+    masked["reward"][0, 7] = 0.0  # the confident bin
+    assert open_loss(masked) == pytest.approx(base, rel=1e-6)
+    # step 5 lies in windows 1-5 and 5-9, before that episode start: scored
+    scored = {k: v.clone() for k, v in batch.items()}
+    scored["reward"][0, 5] = 0.0
+    assert open_loss(scored) < base - 1e-2
+    # the same step in sequence 1 (no episode start there) is scored too
+    other = {k: v.clone() for k, v in batch.items()}
+    other["reward"][1, 7] = 0.0
+    assert open_loss(other) < base - 1e-2
+
+
+def test_open_loop_loss_trains_the_prior_and_not_the_decoder():
+    batch = _open_batch()
+    wm = model(cfg=OPEN)
+    posts, _ = wm.observe(batch["obs"], batch["prev_action"], batch["is_first"])
+    wm._open_loop_loss(posts, batch).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in wm.prior_net.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in wm.cost_head.parameters())
+    assert all(p.grad is None or p.grad.abs().max() == 0 for p in wm.decoder.parameters())
+
+
+def test_open_loop_horizon_is_checked_against_the_sequence():
+    with pytest.raises(ConfigError, match="open_loop_horizon"):
+        from_mapping(WorldModelConfig, {"seq_len": 8, "open_loop_horizon": 8})

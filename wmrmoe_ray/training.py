@@ -130,7 +130,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="pipelined sampling: the env runners sample while the learner updates (default); "
         "--no-overlap-sampling samples one fragment per runner, then learns",
     )
-    p.add_argument("--save-replay", action="store_true", help="include the replay buffer in checkpoints")
+    p.add_argument(
+        "--save-replay",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="include the replay buffer in checkpoints (default; about 225 bytes per stored env step, 25 MB "
+        "at 110 000 steps); --no-save-replay: smaller checkpoints, and --resume restarts from an "
+        "empty replay",
+    )
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
     p.set_defaults(func=cmd_train)
 
@@ -176,10 +183,11 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
     env_cfg = CMDPConfig.from_dict(parse_assignments(args.env_set, "--env-set"))
     out = Path(args.out)
     ckpt = out / "checkpoint"
+    resume_from = None
     if args.resume:
         if args.overwrite:
             raise UsageError("--resume and --overwrite contradict each other; pick one.")
-        _check_checkpoint(ckpt)
+        resume_from = resume_checkpoint(ckpt)
         saved = json.loads((out / "config.json").read_text())
         saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
@@ -198,7 +206,10 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         if not torch.cuda.is_available():
             raise UsageError("--learner-device cuda: this machine has no CUDA GPU; use --learner-device cpu.")
     check_address(args.address)
-    return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt}
+    return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt, "resume_from": resume_from}
+
+
+PREVIOUS_SUFFIX = ".prev"  # the checkpoint before the newest (save_checkpoint keeps two)
 
 
 def _check_checkpoint(ckpt: Path) -> None:
@@ -279,19 +290,82 @@ def result_row(result: dict[str, Any], wall_s: float) -> dict[str, float]:
     return row
 
 
+def rows_up_to(rows: list[dict[str, float]], iteration: int) -> tuple[list[dict[str, float]], int]:
+    """The results rows of iterations ``<= iteration`` (a checkpoint's), and how many were dropped:
+    rows written after the last checkpoint would otherwise appear twice after ``--resume``."""
+    kept = [r for r in rows if not r.get("iteration", 0) > iteration]
+    return kept, len(rows) - len(kept)
+
+
 def save_checkpoint(algo: Any, ckpt: Path) -> None:
-    """Write the checkpoint to a temporary directory, then swap it in (never half-written)."""
+    """Write the checkpoint to ``checkpoint.tmp``, then rotate it in: the one it replaces becomes
+    ``checkpoint.prev``, so the two newest are kept and a crash at any point of a save leaves one
+    that :func:`resume_checkpoint` finds (``checkpoint``, or ``checkpoint.prev`` between the renames).
+    """
     tmp = ckpt.with_name(ckpt.name + ".tmp")
-    old = ckpt.with_name(ckpt.name + ".old")
-    for p in (tmp, old):
-        if p.exists():
-            shutil.rmtree(p)
+    prev = ckpt.with_name(ckpt.name + PREVIOUS_SUFFIX)
+    if tmp.exists():
+        shutil.rmtree(tmp)
     algo.save_to_path(str(tmp.resolve()))  # WMRMoE adds wmrmoe_policy.pt
     if ckpt.exists():
-        ckpt.rename(old)
+        if prev.exists():
+            shutil.rmtree(prev)
+        ckpt.rename(prev)
     tmp.rename(ckpt)
-    if old.exists():
-        shutil.rmtree(old)
+
+
+def _interrupt_on_signals() -> Any:
+    """SIGTERM and SIGINT end training as Ctrl-C does (checkpoint and results saved, exit 130),
+    also where a background start (``nohup ... &``) left SIGINT ignored; returns the undo."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    before = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def restore() -> None:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+    return restore
+
+
+def _save(algo: Any, ckpt: Path, out: Path, rows: list[dict[str, float]]) -> None:
+    """The results rows first, then the checkpoint: a crash between the two leaves rows past the
+    checkpoint, which ``--resume`` drops (:func:`rows_up_to`), never a gap."""
+    from wmrmoe_ray.eval.outputs import write_parquet
+
+    write_parquet(out / "results.parquet", rows)
+    save_checkpoint(algo, ckpt)
+
+
+def resume_checkpoint(ckpt: Path) -> Path:
+    """The checkpoint ``--resume`` restores: ``ckpt`` if usable, else the one kept before it
+    (``checkpoint.prev``; ``checkpoint.old`` of older versions), said on stderr; else a UsageError."""
+    try:
+        _check_checkpoint(ckpt)
+        return ckpt
+    except UsageError as first:
+        for suffix in (PREVIOUS_SUFFIX, ".old"):
+            alt = ckpt.with_name(ckpt.name + suffix)
+            if not alt.is_dir():
+                continue
+            try:
+                _check_checkpoint(alt)
+            except UsageError:
+                continue
+            print(
+                f"--resume: {ckpt} is missing or incomplete (a save was interrupted); "
+                f"resuming from the one before it, {alt}.",
+                file=sys.stderr,
+            )
+            return alt
+        raise first
 
 
 def snapshot_marks(stop: int, every: int, planner_start: int) -> list[int]:
@@ -316,7 +390,7 @@ def save_snapshot(ckpt: Path, out: Path, env_steps: int) -> Path:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from wmrmoe_ray.cluster import init_ray
-    from wmrmoe_ray.eval.outputs import read_parquet_records, write_json, write_parquet
+    from wmrmoe_ray.eval.outputs import read_parquet_records, write_json
 
     plan = prepare_train(args)
     method, env_cfg, out, ckpt = plan["method"], plan["env_cfg"], plan["out"], plan["ckpt"]
@@ -324,8 +398,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         for name in ("results.parquet", "config.json"):
             if (out / name).exists():
                 (out / name).unlink()
-        if ckpt.exists():
-            shutil.rmtree(ckpt)
+        for name in ("", PREVIOUS_SUFFIX, ".tmp"):
+            if ckpt.with_name(ckpt.name + name).exists():
+                shutil.rmtree(ckpt.with_name(ckpt.name + name))
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, float]] = []
     if args.resume and (out / "results.parquet").exists():
@@ -354,16 +429,32 @@ def cmd_train(args: argparse.Namespace) -> int:
     algo = None
     t_start = time.perf_counter()
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
+    restore_signals = _interrupt_on_signals()
     try:
         algo = build_config(method, env_cfg, args).build_algo()
         if not args.quiet:
             algo.progress = lambda msg: print(msg, file=sys.stderr, flush=True)
         if args.resume:
-            algo.restore_from_path(str(ckpt.resolve()))
+            algo.restore_from_path(str(plan["resume_from"].resolve()))
             print(
-                f"resumed from {ckpt} at {algo._env_steps} env steps, iteration {algo.iteration}",
+                f"resumed from {plan['resume_from']} at {algo._env_steps} env steps, "
+                f"iteration {algo.iteration}",
                 file=sys.stderr,
             )
+            if not algo.replay_restored:
+                print(
+                    "--resume: this checkpoint holds no replay (it was saved with --no-save-replay); "
+                    "training continues from an empty replay, so the world model first learns again "
+                    "from new steps only.",
+                    file=sys.stderr,
+                )
+            rows, dropped = rows_up_to(rows, algo.iteration)
+            if dropped:
+                print(
+                    f"--resume: {dropped} results row(s) after the checkpoint's iteration "
+                    f"{algo.iteration} dropped (they are trained again)",
+                    file=sys.stderr,
+                )
         _record_placement(algo, out, ray)
         last_steps, last_t = algo._env_steps, time.perf_counter()
         marks = [
@@ -384,23 +475,21 @@ def cmd_train(args: argparse.Namespace) -> int:
                 print(_progress(row, args.stop_env_steps), file=sys.stderr, flush=True)
             crossed = bool(marks) and algo._env_steps >= marks[0]
             if algo.iteration % args.checkpoint_every == 0 or crossed:
-                save_checkpoint(algo, ckpt)
-                write_parquet(out / "results.parquet", rows)
+                _save(algo, ckpt, out, rows)
             if crossed:  # the first checkpoint at or after the mark
                 save_snapshot(ckpt, out, int(algo._env_steps))
                 marks = [m for m in marks if m > algo._env_steps]
-        save_checkpoint(algo, ckpt)
-        write_parquet(out / "results.parquet", rows)
+        _save(algo, ckpt, out, rows)
     except KeyboardInterrupt:
         if algo is not None:
-            save_checkpoint(algo, ckpt)
-            write_parquet(out / "results.parquet", rows)
+            _save(algo, ckpt, out, rows)
             print(
                 f"interrupted; checkpoint and results saved in {out} (continue with --resume)",
                 file=sys.stderr,
             )
         return 130
     finally:
+        restore_signals()
         if algo is not None:
             algo.stop()
         ray.shutdown()

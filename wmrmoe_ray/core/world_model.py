@@ -92,6 +92,12 @@ class WorldModelConfig:
     grad_clip: float = 100.0  # global gradient-norm clip
     batch_size: int = 16  # B sequences per update
     seq_len: int = 64  # T steps per sequence
+    # open-loop head loss (PlaNet's overshooting for the heads; off = 0, the paper's loss): from
+    # posterior states every ``open_loop_stride`` steps, ``open_loop_horizon`` prior steps under the
+    # real actions, the reward, cost and continuation losses on those imagined states, x weight
+    open_loop_horizon: int = 0  # K
+    open_loop_stride: int = 4
+    open_loop_weight: float = 1.0
 
     def validate(self) -> None:
         for name in ("obs_dim", "action_dim", "deter", "stoch_groups", "hidden", "head_hidden"):
@@ -121,6 +127,9 @@ class WorldModelConfig:
         check_range("world_model.grad_clip", self.grad_clip, 0.0, lo_open=True)
         check_range("world_model.batch_size", self.batch_size, 1)
         check_range("world_model.seq_len", self.seq_len, 2)
+        check_range("world_model.open_loop_horizon", self.open_loop_horizon, 0, self.seq_len - 1)
+        check_range("world_model.open_loop_stride", self.open_loop_stride, 1)
+        check_range("world_model.open_loop_weight", self.open_loop_weight, 0.0)
         if self.bins % 2 == 0:
             raise ConfigError(
                 f"world_model.bins={self.bins} must be odd so that 0 is a bin centre; use {self.bins + 1}."
@@ -406,6 +415,9 @@ class RSSMWorldModel(nn.Module):
         }
         means = {k: v.mean() for k, (_, v) in terms.items()}
         total = sum((w * means[k] for k, (w, _) in terms.items()), torch.zeros((), device=feat.device))
+        if cfg.open_loop_horizon > 0 and cfg.open_loop_weight > 0.0 and t > cfg.open_loop_horizon:
+            means["open_loop"] = self._open_loop_loss(posts, batch)
+            total = total + cfg.open_loop_weight * means["open_loop"]
         with torch.no_grad():
             pred = self._prediction(reward_logits, cost_logits, cont_logit)
             scalars = {f"wm/{k}": v for k, v in means.items()}
@@ -422,6 +434,43 @@ class RSSMWorldModel(nn.Module):
         return total, metrics, {k: v.detach() for k, v in posts.items()}
 
     # -- internals -------------------------------------------------------------------------
+    def _open_loop_loss(self, posts: State, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Head losses on ``K`` prior steps from posterior states (``open_loop_*``, module docstring).
+
+        Start ``t`` every ``open_loop_stride`` steps with ``t + K < T``; imagined step ``k``
+        (``s_{t+k+1}`` under the real ``a_{t+k}`` = ``prev_action[:, t+k+1]``) is scored against
+        the targets received on arriving at ``o_{t+k+1}``, until the next episode starts (an
+        ``is_first`` at or before ``t+k+1`` masks it); the episode's last step (a collision's cost,
+        ``cont = 0``) is scored. Gradients reach the heads, the prior and the start posteriors.
+        """
+        cfg = self.cfg
+        K = cfg.open_loop_horizon
+        t = batch["is_first"].shape[1]
+        ts = torch.arange(0, t - K, cfg.open_loop_stride, device=batch["is_first"].device)
+        idx = ts[:, None] + 1 + torch.arange(K, device=ts.device)  # (S, K): t + k + 1
+        state = {"deter": posts["deter"][:, ts].flatten(0, 1), "stoch": posts["stoch"][:, ts].flatten(0, 1)}
+        actions = batch["prev_action"][:, idx].flatten(0, 1)  # (B S, K, A)
+        first = batch["is_first"][:, idx].flatten(0, 1).to(actions.dtype)
+        valid = torch.cumprod(1.0 - first, -1)  # (B S, K): still the start's episode
+        step = self.imagine_stepper(sample=True)
+        feats = []
+        for k in range(K):
+            state = step(state, actions[:, k])
+            feats.append(self.features(state))
+        feat = torch.stack(feats, 1)  # (B S, K, F)
+        reward = batch["reward"][:, idx].flatten(0, 1)
+        cost = batch["cost"][:, idx].flatten(0, 1)
+        cont = batch["cont"][:, idx].flatten(0, 1)
+        cost_w = torch.where(cost >= cfg.cost_pos_threshold, cfg.cost_pos_weight, 1.0)
+        cont_logit = self.cont_head(feat).squeeze(-1)
+        per_step = (
+            cfg.reward_weight * self.reward_bins.loss(self.reward_head(feat), reward)
+            + cfg.cost_weight * self.cost_bins.loss(self.cost_head(feat), cost) * cost_w
+            + cfg.cont_weight
+            * F.binary_cross_entropy_with_logits(cont_logit, cont.to(cont_logit.dtype), reduction="none")
+        )
+        return (per_step * valid).sum() / valid.sum().clamp(min=1.0)
+
     def _logits(self, flat: torch.Tensor) -> torch.Tensor:
         shaped = flat.reshape(*flat.shape[:-1], self.cfg.stoch_groups, self.cfg.stoch_classes)
         return unimix_logits(shaped, self.cfg.unimix)

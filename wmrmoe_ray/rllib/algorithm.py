@@ -222,6 +222,7 @@ class WMRMoE(Algorithm):
         self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0, "runner_s": 0.0, "span_s": 0.0}
         self._last_step_end: float | None = None  # pipelined runners sample between iterations too
         self._recent_disc_cost: list[float] = []
+        self.replay_restored = False  # set_state: the checkpoint held the replay's rows
         # where a long catch-up reports (``wmrmoe train`` prints to stderr unless --quiet)
         self.progress: Callable[[str], None] | None = None
 
@@ -393,7 +394,8 @@ class WMRMoE(Algorithm):
             self._env_steps = int(ours["env_steps"])
             self._busy = {"runner_s": 0.0, "span_s": 0.0, **ours["busy"]}  # older checkpoints lack them
             self._recent_disc_cost = list(ours["recent_disc_cost"])
-            if ours.get("replay") is not None:
+            self.replay_restored = ours.get("replay") is not None
+            if self.replay_restored:
                 self.replay.load_state_dict(ours["replay"])
             else:
                 self.replay.rng.bit_generator.state = ours["replay_rng"]
