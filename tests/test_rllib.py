@@ -207,10 +207,18 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
         [sys.executable, *common, "--stop-env-steps", "120", "--resume"], capture_output=True, text=True
     )
     assert third.returncode == 0, third.stderr[-3000:]
-    assert "resuming from the one before it" in third.stderr and "dropped" in third.stderr
+    assert "is missing (a save was interrupted); resuming from the one before it" in third.stderr and "dropped" in third.stderr
     rows3 = pq.read_table(out / "results.parquet").to_pylist()
     assert [r["iteration"] for r in rows3] == list(range(1, len(rows3) + 1))
     assert rows3[-1]["env_steps"] == 120
+    # a checkpoint changed after it was written is refused before its pickled state is loaded
+    state = next(p for p in (out / "checkpoint").rglob("*.pkl"))
+    state.write_bytes(state.read_bytes() + b"\x00")
+    tampered = subprocess.run(
+        [sys.executable, *common, "--stop-env-steps", "140", "--resume"], capture_output=True, text=True
+    )
+    assert tampered.returncode == 2 and "SHA-256 mismatch" in tampered.stderr, tampered.stderr[-2000:]
+    assert "Traceback" not in tampered.stderr
     # bad resume input is refused before Ray starts
     bad = subprocess.run(
         [sys.executable, *common[:-4], "--stop-env-steps", "120", "--resume", "--set", "planner.horizon=4"],
@@ -417,7 +425,7 @@ def test_a_crash_between_the_renames_of_a_save_leaves_a_checkpoint(tmp_path, mon
             Path(path).mkdir(parents=True)
             (Path(path) / "marker").write_text(str(FakeAlgo.n))
 
-    def check(ckpt):
+    def check(ckpt, trust=False):
         if not (ckpt / "marker").is_file():
             raise training.UsageError(f"--resume: no checkpoint at {ckpt}")
 

@@ -76,6 +76,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--address", default=None, help="existing Ray cluster; default: a local Ray")
     p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint")
+    p.add_argument(
+        "--trust-checkpoint",
+        action="store_true",
+        help="--resume a checkpoint whose SHA-256 manifest is missing or does not match (its pickled "
+        "state runs code when loaded: only one you trust)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out")
     p.add_argument("--learner-device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument(
@@ -187,7 +193,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
     if args.resume:
         if args.overwrite:
             raise UsageError("--resume and --overwrite contradict each other; pick one.")
-        resume_from = resume_checkpoint(ckpt)
+        resume_from = resume_checkpoint(ckpt, trust=args.trust_checkpoint)
         saved = json.loads((out / "config.json").read_text())
         saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
@@ -212,7 +218,8 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
 PREVIOUS_SUFFIX = ".prev"  # the checkpoint before the newest (save_checkpoint keeps two)
 
 
-def _check_checkpoint(ckpt: Path) -> None:
+def _check_checkpoint(ckpt: Path, trust: bool = False) -> None:
+    from wmrmoe_ray.rllib.manifest import ManifestError, verify_manifest
     from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
 
     if not ckpt.is_dir() or not (ckpt / POLICY_FILE).is_file():
@@ -227,6 +234,11 @@ def _check_checkpoint(ckpt: Path) -> None:
         raise UsageError(f"--resume: {exc}") from None
     if not any(ckpt.glob("*.pkl")) and not any(ckpt.glob("*.json")):
         raise UsageError(f"--resume: {ckpt} is not an RLlib checkpoint (no state files).")
+    if not trust:
+        try:
+            verify_manifest(ckpt)
+        except ManifestError as exc:
+            raise UsageError(f"--resume: {exc}") from None
 
 
 def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
@@ -302,11 +314,14 @@ def save_checkpoint(algo: Any, ckpt: Path) -> None:
     ``checkpoint.prev``, so the two newest are kept and a crash at any point of a save leaves one
     that :func:`resume_checkpoint` finds (``checkpoint``, or ``checkpoint.prev`` between the renames).
     """
+    from wmrmoe_ray.rllib.manifest import write_manifest
+
     tmp = ckpt.with_name(ckpt.name + ".tmp")
     prev = ckpt.with_name(ckpt.name + PREVIOUS_SUFFIX)
     if tmp.exists():
         shutil.rmtree(tmp)
     algo.save_to_path(str(tmp.resolve()))  # WMRMoE adds wmrmoe_policy.pt
+    write_manifest(tmp)  # --resume checks it before unpickling (rllib/manifest.py)
     if ckpt.exists():
         if prev.exists():
             shutil.rmtree(prev)
@@ -344,28 +359,24 @@ def _save(algo: Any, ckpt: Path, out: Path, rows: list[dict[str, float]]) -> Non
     save_checkpoint(algo, ckpt)
 
 
-def resume_checkpoint(ckpt: Path) -> Path:
-    """The checkpoint ``--resume`` restores: ``ckpt`` if usable, else the one kept before it
-    (``checkpoint.prev``; ``checkpoint.old`` of older versions), said on stderr; else a UsageError."""
-    try:
-        _check_checkpoint(ckpt)
-        return ckpt
-    except UsageError as first:
+def resume_checkpoint(ckpt: Path, trust: bool = False) -> Path:
+    """The checkpoint ``--resume`` restores: ``ckpt``, or where it is missing (a save cut between
+    its two renames) the one kept before it (``checkpoint.prev``; ``checkpoint.old`` of older
+    versions), said on stderr. A ``ckpt`` that exists but fails its checks is refused, never
+    passed over for an older one."""
+    if not ckpt.exists():
         for suffix in (PREVIOUS_SUFFIX, ".old"):
             alt = ckpt.with_name(ckpt.name + suffix)
-            if not alt.is_dir():
-                continue
-            try:
-                _check_checkpoint(alt)
-            except UsageError:
-                continue
-            print(
-                f"--resume: {ckpt} is missing or incomplete (a save was interrupted); "
-                f"resuming from the one before it, {alt}.",
-                file=sys.stderr,
-            )
-            return alt
-        raise first
+            if alt.is_dir():
+                _check_checkpoint(alt, trust)
+                print(
+                    f"--resume: {ckpt} is missing (a save was interrupted); resuming from the one "
+                    f"before it, {alt}.",
+                    file=sys.stderr,
+                )
+                return alt
+    _check_checkpoint(ckpt, trust)
+    return ckpt
 
 
 def snapshot_marks(stop: int, every: int, planner_start: int) -> list[int]:

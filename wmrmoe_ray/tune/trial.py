@@ -46,6 +46,7 @@ def train_trial(config: dict[str, Any]) -> None:
     import ray
     import torch
 
+    from wmrmoe_ray.rllib.manifest import verify_manifest, write_manifest
     from wmrmoe_ray.training import result_row, runner_locations
     from wmrmoe_ray.tune.spec import SweepSpec
 
@@ -59,6 +60,7 @@ def train_trial(config: dict[str, Any]) -> None:
         ckpt = tune.get_checkpoint()
         if ckpt is not None:
             with ckpt.as_directory() as path:
+                verify_manifest(path)  # before its pickled state runs (rllib/manifest.py)
                 algo.restore_from_path(path)
         runner_nodes = sorted(
             {r["node_id"] for r in runner_locations(algo)} or {ray.get_runtime_context().get_node_id()}
@@ -74,6 +76,7 @@ def train_trial(config: dict[str, Any]) -> None:
                 with tempfile.TemporaryDirectory() as tmp:
                     path = os.path.join(tmp, "checkpoint")
                     algo.save_to_path(path)
+                    write_manifest(path)
                     tune.report(row, checkpoint=tune.Checkpoint.from_directory(path))
             else:
                 tune.report(row)
