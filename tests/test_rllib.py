@@ -536,3 +536,43 @@ def test_sigterm_and_an_ignored_sigint_end_training_with_a_checkpoint(tmp_path):
     rows2 = pq.read_table(out / "results.parquet").to_pylist()
     assert len(rows2) > len(rows)
     assert [r["iteration"] for r in rows2] == list(range(1, len(rows2) + 1))
+
+
+def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray_local):
+    from wmrmoe_ray.rllib.learner import NonFiniteLossError
+
+    algo = build(
+        {
+            "world_model": {"batch_size": 2},
+            "training": {"prefill_steps": 8, "planner_start_steps": 8, "max_nonfinite_updates": 3},
+        }
+    )
+    try:
+        mod = learner_module(algo)
+        real_loss = mod.world_model.loss
+        calls = {"n": 0, "nan_from": 10**9}
+
+        def loss(batch):
+            total, metrics, posts = real_loss(batch)
+            calls["n"] += 1
+            if calls["n"] >= calls["nan_from"]:
+                total = total * float("nan")
+            return total, metrics, posts
+
+        mod.world_model.loss = loss
+        first = algo.train()
+        assert first["wmrmoe/learner_updates"] > 0
+        assert first["learners"]["default_policy"]["learner/skipped_updates"] == 0
+        calls["nan_from"] = calls["n"] + 1  # every later update's world-model loss is NaN
+        before = {k: v.clone() for k, v in mod.state_dict().items()}
+        lam = float(mod.lagrange_lambda)
+        with pytest.raises(NonFiniteLossError, match="3 learner updates in a row.*world_model"):
+            for _ in range(20):
+                result = algo.train()
+                assert result["learners"]["default_policy"]["learner/skipped_updates"] >= 1
+        after = mod.state_dict()
+        changed = [k for k in before if not torch.equal(before[k], after[k])]
+        assert changed == [], changed  # nothing applied: weights, targets and lambda as they were
+        assert float(mod.lagrange_lambda) == lam
+    finally:
+        algo.stop()

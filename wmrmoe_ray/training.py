@@ -47,6 +47,7 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "actor_loss": ("learners", "default_policy", "actor/loss"),
     "critic_loss": ("learners", "default_policy", "critic/loss"),
     "router_loss": ("learners", "default_policy", "router/loss"),
+    "skipped_updates": ("learners", "default_policy", "learner/skipped_updates"),
     "sample_s": ("wmrmoe/sample_s",),
     "learn_s": ("wmrmoe/learn_s",),
     "iter_s": ("wmrmoe/iter_s",),
@@ -499,6 +500,15 @@ def cmd_train(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         return 130
+    except Exception as exc:
+        from wmrmoe_ray.rllib.learner import NonFiniteLossError
+
+        cause = exc if isinstance(exc, NonFiniteLossError) else getattr(exc, "cause", None)
+        if not isinstance(cause, NonFiniteLossError) or algo is None:
+            raise
+        _save(algo, ckpt, out, rows)  # the skipped updates applied nothing: the state is sound
+        print(f"wmrmoe train: {cause}\ncheckpoint and results saved in {out}.", file=sys.stderr)
+        return 1
     finally:
         restore_signals()
         if algo is not None:

@@ -71,6 +71,9 @@ class TrainingConfig:
     lagrange_every: int = 1  # learner updates per dual step on lambda
     target_every: int = 1  # learner updates per EMA step of the slow critics
     router_start_steps: int = 10_000  # env steps before router distillation (needs planner traces)
+    # learner updates in a row with a non-finite loss (each skipped, nothing applied) before training
+    # stops with the loss named
+    max_nonfinite_updates: int = 25
     imagine_starts: int = 0  # posterior states the expert imagines from per update (0: all B * T)
     # cost-prioritised replay (rllib/replay.py): this share of each batch's windows holds a row
     # whose cost is >= cost_replay_threshold (collisions and departures cost 5)
@@ -89,6 +92,7 @@ class TrainingConfig:
             raise ConfigError(f"training.prefill_burst_len={[lo, hi]} must be [low >= 1, high >= low].")
         check_range("training.prefill_burst_steer", self.prefill_burst_steer, 0.0, 1.0)
         check_range("training.prefill_aggressive_prob", self.prefill_aggressive_prob, 0.0, 1.0)
+        check_range("training.max_nonfinite_updates", self.max_nonfinite_updates, 1)
         check_range("training.prefill_aggressive_v0", self.prefill_aggressive_v0, 1.0, 60.0)
         check_range("training.prefill_aggressive_headway", self.prefill_aggressive_headway, 0.01, 5.0)
         check_range("training.planner_start_steps", self.planner_start_steps, 0)

@@ -26,6 +26,10 @@ from wmrmoe_ray.core.router import gate_loss
 OPTIMIZERS = ("world_model", "actor", "critic", "router")
 
 
+class NonFiniteLossError(RuntimeError):
+    """``training.max_nonfinite_updates`` learner updates in a row had a non-finite loss."""
+
+
 class WMRMoETorchLearner(TorchLearner):
     def build(self) -> None:
         threads = getattr(self.config, "learner_threads", None)
@@ -37,6 +41,8 @@ class WMRMoETorchLearner(TorchLearner):
         self._updates = 0
         self._env_steps = 0  # from the last update's timesteps (router_start_steps)
         self._finite: dict[str, bool] = {}  # module id -> this update's clip norms were all finite
+        self._skipped: dict[str, bool] = {}  # module id -> this update's loss was not finite (skipped)
+        self._nonfinite_run = 0  # updates in a row with a skipped module
 
     def _lag(self, module_id: str) -> Lagrange:
         if module_id not in self._lagrange:
@@ -135,6 +141,7 @@ class WMRMoETorchLearner(TorchLearner):
 
         # Router distillation on the replayed steps where the planner acted.
         total = wm_loss + critic_loss + actor_loss
+        parts = {"world_model": wm_loss, "critic": critic_loss, "actor": actor_loss}
         planned = batch["trace_planned"].reshape(-1) > 0.5
         if self._env_steps >= cfg.training.router_start_steps and bool(planned.any()):
             feat = mod.world_model.features(start)[planned].detach()
@@ -153,16 +160,42 @@ class WMRMoETorchLearner(TorchLearner):
                 enabled=cfg.planner.enabled(),
             )
             total = total + router_loss
+            parts["router"] = router_loss
             metrics |= router_metrics
             metrics["router/planned_frac"] = float(planned.float().mean())
         self.metrics.log_dict(metrics, key=module_id, window=1)
+        bad = [name for name, value in parts.items() if not bool(torch.isfinite(value.detach()))]
+        self._skipped[module_id] = bool(bad)
+        self.metrics.log_value(
+            (module_id, "learner/skipped_updates"), float(bool(bad)), reduce="sum", clear_on_reduce=True
+        )
+        if bad:
+            self._check_nonfinite_run(module_id, bad)
+            # skip the update: a loss with no path to any parameter leaves every gradient None, so
+            # no optimizer moves (and, below, neither the targets nor lambda)
+            return torch.zeros((), device=total.device, requires_grad=True)
         return total
+
+    def _check_nonfinite_run(self, module_id: str, bad: list[str]) -> None:
+        limit = self.module[module_id].unwrapped().method_cfg.training.max_nonfinite_updates
+        if self._nonfinite_run + 1 >= limit:
+            raise NonFiniteLossError(
+                f"{limit} learner updates in a row had a non-finite loss (this one: {', '.join(bad)}); "
+                "each was skipped and training stops here. Lower that part's learning rate (e.g. "
+                "world_model.lr, expert.actor_lr), check the env's rewards and costs, or --resume from "
+                "the last checkpoint (the skipped updates changed nothing)."
+            )
 
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
         super().after_gradient_based_update(timesteps=timesteps)
         self._updates += 1
         self._env_steps = int(timesteps.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, self._env_steps) or 0)
+        skipped = self._skipped
+        self._skipped = {}
+        self._nonfinite_run = self._nonfinite_run + 1 if any(skipped.values()) else 0
         for module_id in self.module.keys():  # noqa: SIM118 (MultiRLModule iterates differently)
+            if skipped.get(module_id, False):
+                continue
             mod = self.module[module_id].unwrapped()
             training = mod.method_cfg.training
             if self._updates % training.target_every == 0:
