@@ -207,7 +207,8 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
         [sys.executable, *common, "--stop-env-steps", "120", "--resume"], capture_output=True, text=True
     )
     assert third.returncode == 0, third.stderr[-3000:]
-    assert "is missing (a save was interrupted); resuming from the one before it" in third.stderr and "dropped" in third.stderr
+    assert "is missing (a save was interrupted); resuming from the one before it" in third.stderr
+    assert "dropped" in third.stderr
     rows3 = pq.read_table(out / "results.parquet").to_pylist()
     assert [r["iteration"] for r in rows3] == list(range(1, len(rows3) + 1))
     assert rows3[-1]["env_steps"] == 120
@@ -566,7 +567,7 @@ def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray
         calls["nan_from"] = calls["n"] + 1  # every later update's world-model loss is NaN
         before = {k: v.clone() for k, v in mod.state_dict().items()}
         lam = float(mod.lagrange_lambda)
-        with pytest.raises(NonFiniteLossError, match="3 learner updates in a row.*world_model"):
+        with pytest.raises(NonFiniteLossError, match=r"3 learner updates in a row.*world_model"):
             for _ in range(20):
                 result = algo.train()
                 assert result["learners"]["default_policy"]["learner/skipped_updates"] >= 1

@@ -101,3 +101,69 @@ def test_cell_table_mean_and_std_over_seeds():
     assert row["n_seeds"] == 2 and row["episodes"] == 6 and row["std_over"] == "seeds"
     assert row["AER_mean"] == pytest.approx(15.0) and row["AER_std"] == pytest.approx(5.0)
     assert row["SR_mean"] == pytest.approx(100.0)
+
+
+def test_resume_with_a_changed_spec_is_refused_naming_the_difference(tmp_path, capsys):
+    import json
+
+    import ray
+
+    from wmrmoe_ray.cli import main
+    from wmrmoe_ray.tune.spec import spec_dict
+
+    path = pathlib.Path(CONFIGS[0]).parent / "seeds.yaml"
+    spec = load_spec(path, smoke=True)
+    out = tmp_path / "sweep"
+    (out / "tune" / spec.name).mkdir(parents=True)
+    (out / "spec.json").write_text(json.dumps(spec_dict(spec), default=str))
+    args = ["tune", str(path), "--smoke", "--out", str(out), "--resume"]
+    assert main([*args, "--set", "budget.eval_episodes=1", "--address", "127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert "spec differs" in err and "budget.eval_episodes: 2 -> 1" in err
+    assert not ray.is_initialized()
+    # the same spec passes this check (and then stops at the unreachable address, before any work)
+    assert main([*args, "--address", "127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert "spec differs" not in err and "127.0.0.1:1" in err
+
+
+def test_the_dh_search_draws_its_samples_from_its_seed(monkeypatch):
+    from ray.tune.search import basic_variant
+    from ray.tune.search.variant_generator import generate_variants
+
+    from wmrmoe_ray.tune.sweep import param_space, search_algorithm
+
+    seen = {}
+    monkeypatch.setattr(basic_variant, "BasicVariantGenerator", lambda **kw: seen.update(kw) or "gen")
+    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "dh_tuning.yaml")
+    assert spec.search is not None and search_algorithm(spec) == "gen"
+    assert seen == {"random_state": spec.search.seed}
+    assert search_algorithm(load_spec(pathlib.Path(CONFIGS[0]).parent / "seeds.yaml")) is None
+
+    def draws(seed):
+        space = param_space(spec)
+        return [v["cell"][spec.search.param] for _, v in generate_variants(space, random_state=seed)]
+
+    assert draws(spec.search.seed) == draws(spec.search.seed)
+    assert draws(spec.search.seed) != draws(spec.search.seed + 1)
+
+
+def test_a_failed_trial_is_reported_and_the_others_kept():
+    from types import SimpleNamespace
+
+    from wmrmoe_ray.tune.sweep import collect_trials
+
+    ok = SimpleNamespace(
+        error=None,
+        path="/x/train_trial_a",
+        config={"cell": {"training.seed": 0}},
+        checkpoint=SimpleNamespace(path="/x/train_trial_a/checkpoint_000001"),
+        metrics={"env_steps": 100, "SR": 50.0},
+    )
+    bad = SimpleNamespace(
+        error=RuntimeError("boom\nstack"), path="/x/train_trial_b", config={"cell": {"training.seed": 1}}
+    )
+    trials = collect_trials([ok, bad])
+    assert [t["trial_id"] for t in trials] == ["train_trial_a", "train_trial_b"]
+    assert not trials[0].get("failed") and trials[0]["checkpoint"].endswith("checkpoint_000001")
+    assert trials[1]["failed"] and trials[1]["error"].startswith("RuntimeError: boom")

@@ -60,6 +60,8 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
             f"--out {str(out)!r} already holds a sweep; pass --resume to continue it, --overwrite to "
             "replace it, or choose another directory."
         )
+    if args.resume:
+        _check_same_spec(out, spec)
     if spec.kind == "eval":
         for ckpt in spec.checkpoints:
             try:
@@ -68,6 +70,53 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
                 raise UsageError(f"{args.file}: checkpoint {ckpt!r}: {exc}") from None
     check_address(args.address)
     return {"spec": spec, "out": out}
+
+
+SPEC_FILE = "spec.json"  # the spec a sweep started with (--resume compares against it)
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out |= _flat(v, f"{prefix}.{k}" if prefix else str(k))
+    return out
+
+
+def spec_differences(before: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """``key: old -> new`` for every leaf that differs between two spec dicts."""
+    a, b = _flat(before), _flat(now)
+    missing = object()
+    return [
+        f"{k}: {a.get(k, '(absent)')!r} -> {b.get(k, '(absent)')!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k, missing) != b.get(k, missing)
+    ]
+
+
+def _check_same_spec(out: Path, spec: Any) -> None:
+    import json
+
+    from wmrmoe_ray.tune.spec import spec_dict
+
+    saved_file = out / SPEC_FILE
+    if not saved_file.is_file():
+        meta = out / "sweep.json"  # sweeps started before spec.json was written
+        if not meta.is_file():
+            return
+        saved = json.loads(meta.read_text()).get("spec")
+    else:
+        saved = json.loads(saved_file.read_text())
+    now = json.loads(json.dumps(spec_dict(spec), default=str))
+    diff = spec_differences(saved, now) if saved is not None else []
+    if diff:
+        raise UsageError(
+            f"--resume: the sweep spec differs from the one {out} started with ("
+            + "; ".join(diff[:8])
+            + (f"; and {len(diff) - 8} more" if len(diff) > 8 else "")
+            + "). Resume with the same file, --smoke and --set, or start a new --out."
+        )
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -80,9 +129,17 @@ def cmd_tune(args: argparse.Namespace) -> int:
         for name in ("tune", "eval"):
             if (out / name).exists():
                 shutil.rmtree(out / name)
-        for name in ("sweep.json", "episodes.parquet", "results.parquet", "summary.md"):
+        for name in ("sweep.json", "episodes.parquet", "results.parquet", "summary.md", SPEC_FILE):
             if (out / name).exists():
                 (out / name).unlink()
+    if not args.resume or not (out / SPEC_FILE).exists():
+        import json
+
+        from wmrmoe_ray.eval.outputs import write_json
+        from wmrmoe_ray.tune.spec import spec_dict
+
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / SPEC_FILE, json.loads(json.dumps(spec_dict(spec), default=str)))
     ray = init_ray(args.address, num_cpus=os.cpu_count() or 1)
     try:
         meta = run_sweep(
@@ -100,4 +157,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
         f"sweep {spec.name}: {len(meta['trials'])} trial(s), wall {meta['wall_s']:.0f} s, results in {out}/",
         file=sys.stderr,
     )
+    if meta["failed_trials"]:
+        print(
+            f"sweep {spec.name}: {len(meta['failed_trials'])} trial(s) failed for good and are left out "
+            f"of the tables: {', '.join(meta['failed_trials'])} (errors in {out}/sweep.json and "
+            "summary.md; --resume retries them)",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -68,7 +68,7 @@ def run_train_sweep(
             tune_config=tune.TuneConfig(
                 num_samples=spec.search.num_samples if spec.search else 1,
                 max_concurrent_trials=spec.max_concurrent_trials or None,
-                search_alg=None,
+                search_alg=search_algorithm(spec),
             ),
             run_config=tune.RunConfig(
                 name=spec.name,
@@ -78,16 +78,37 @@ def run_train_sweep(
                 verbose=1 if progress else 0,
             ),
         )
-    grid = tuner.fit()
+    return collect_trials(tuner.fit())
+
+
+def search_algorithm(spec: SweepSpec) -> Any:
+    """Tune's random search seeded by ``search.seed`` (a sweep's d_H samples are reproducible), or
+    None (Tune's default) for a grid."""
+    if spec.search is None:
+        return None
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    return BasicVariantGenerator(random_state=spec.search.seed)
+
+
+def collect_trials(grid: Any) -> list[dict[str, Any]]:
+    """One dict per trial of a Tune result grid; a trial that failed for good (after Tune's retry
+    from its checkpoint) is kept with ``failed`` and its error, so the others still aggregate."""
     trials = []
-    unfinished = []
     for result in grid:
-        if result.error is not None:
-            raise RuntimeError(f"trial {result.path} failed: {result.error}")
-        steps = (result.metrics or {}).get("env_steps") or 0
-        if steps < spec.budget.stop_env_steps:
-            unfinished.append(os.path.basename(result.path))
         cell = dict(result.config["cell"])
+        if result.error is not None:
+            trials.append(
+                {
+                    "trial_id": os.path.basename(result.path),
+                    "cell": cell,
+                    "checkpoint": None,
+                    "failed": True,
+                    "error": f"{type(result.error).__name__}: {result.error}"[:2000],
+                    "metrics": {},
+                }
+            )
+            continue
         trials.append(
             {
                 "trial_id": os.path.basename(result.path),
@@ -113,6 +134,8 @@ def evaluate_trials(
     cache.mkdir(parents=True, exist_ok=True)
     records: list[dict[str, Any]] = []
     for trial in trials:
+        if trial.get("failed"):
+            continue
         file = cache / f"{trial['trial_id']}.parquet"
         if file.exists():
             records.extend(read_parquet_records(file))
@@ -188,12 +211,19 @@ def run_sweep(
     best = best_and_front(spec, cells) if spec.objective else None
     write_parquet(out / "episodes.parquet", records)
     write_parquet(out / "results.parquet", cells)
-    write_text(out / "summary.md", sweep_markdown(spec, cells, criteria, best))
+    failed = [t for t in trials if t.get("failed")]
+    summary = sweep_markdown(spec, cells, criteria, best)
+    if failed:
+        summary += "\n## Failed trials (left out of the tables)\n\n" + "".join(
+            f"- `{t['trial_id']}` ({cell_label(t['cell'])}): {t['error'].splitlines()[0]}\n" for t in failed
+        )
+    write_text(out / "summary.md", summary)
     nodes = sorted({n for t in trials for n in str(t["metrics"].get("runner_nodes") or "").split(",") if n})
     meta = {
         "spec": spec_dict(spec),
         "smoke": smoke,
         "trials": trials,
+        "failed_trials": [t["trial_id"] for t in failed],
         "criteria": criteria,
         "best": best,
         "runner_nodes": nodes,
