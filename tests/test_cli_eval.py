@@ -197,3 +197,81 @@ def test_the_safety_layer_option_reaches_a_checkpoint_and_labels_its_rows(tmp_pa
         spec.label == "wm-rmoe:run"
         and spec.build_batch(prepare_eval(args)["configs"][0]).cfg.safety.layer == "off"
     )
+
+
+def _comparable(records):
+    drop = {"host", "node_id", "wall_s"}  # where and how fast, not what happened
+    return [{k: v for k, v in r.items() if k not in drop} for r in records]
+
+
+@pytest.mark.ray
+def test_a_killed_eval_actor_reruns_its_episodes_and_the_records_are_unchanged(ray_local, tmp_path):
+    import os
+
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.harness import EpisodeWorker, make_tasks, run_tasks
+    from wmrmoe_ray.eval.policies import resolve
+
+    marker = str(tmp_path / "killed")
+
+    class DyingOnce(EpisodeWorker):  # its process dies in the middle of one episode, once
+        def run(self, task):
+            if task.index == 1 and not os.path.exists(marker):
+                open(marker, "w").close()
+                os._exit(1)
+            return super().run(task)
+
+    cfg = CMDPConfig.from_dict({"vehicles_count": 6, "duration": 2.0})
+    tasks = make_tasks([cfg], 4, 0)
+    policy = resolve("idm-mobil")
+    seen = []
+    disturbed = run_tasks(
+        policy, tasks, 2, progress=False, worker_cls=DyingOnce, on_job=lambda k, r: seen.append(k)
+    )
+    assert os.path.exists(marker)
+    clean = run_tasks(policy, tasks, 2, progress=False)
+    assert _comparable(disturbed) == _comparable(clean)
+    assert len(seen) == 4 and len(set(seen)) == 4  # each job reported once, when it finished
+
+
+@pytest.mark.ray
+def test_an_interrupted_eval_resumes_and_gives_an_undisturbed_runs_records(tmp_path):
+    import signal
+
+    args = ["eval", "--policy", "idm-mobil", "--episodes", "6", "--workers", "1", "--no-progress", *TINY]
+    out = tmp_path / "ev"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmrmoe_ray.cli", *args, "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    partial = out / "episodes.partial.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if partial.exists() and len(partial.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    kept = len(partial.read_text().splitlines())
+    assert 2 <= kept < 6 and not (out / "episodes.parquet").exists(), kept
+    again, _ = run_cli(*args, "--out", str(out))
+    assert again.returncode == 2 and "--resume" in again.stderr  # never silently restarts
+    resumed, _ = run_cli(*args, "--out", str(out), "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"{kept} finished episode(s) kept" in resumed.stderr
+    assert not partial.exists()
+    clean, _ = run_cli(*args, "--out", str(tmp_path / "clean"))
+    assert clean.returncode == 0, clean.stderr[-3000:]
+    a = pq.read_table(out / "episodes.parquet").to_pylist()
+    b = pq.read_table(tmp_path / "clean" / "episodes.parquet").to_pylist()
+    assert _comparable(a) == _comparable(b)
+    other = tmp_path / "other"  # an interrupted evaluation of something else
+    other.mkdir()
+    (other / "episodes.partial.jsonl").write_text("")
+    (other / "episodes.partial.json").write_text('{"episodes": 7}')
+    changed, _ = run_cli(*args, "--out", str(other), "--resume")
+    assert changed.returncode == 2 and "differ from those of the evaluation interrupted" in changed.stderr
+    nothing, _ = run_cli(*args, "--out", str(tmp_path / "none"), "--resume")
+    assert nothing.returncode == 2 and "no interrupted evaluation" in nothing.stderr

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import json
 import os
 import platform
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -151,6 +153,11 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
         "(default: as the checkpoint was trained; every preset trains without it)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace results already in --out")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted evaluation in --out (its finished episodes are kept)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
@@ -202,8 +209,52 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
     except (ValueError, OSError) as exc:
         raise UsageError(f"--policy {args.policy!r}: {exc}") from None
     out = check_out_dir(args.out, args.overwrite)
+    identity = {
+        "policy": {"name": spec.name, "path": spec.path, "options": spec.options},
+        "env_configs": [c.to_dict() for c in configs],
+        "episodes": args.episodes,
+        "seed_bank": args.seed,
+        "batch": args.batch if spec.batches else 1,
+    }
+    partial, ident_file = out / PARTIAL_FILE, out / PARTIAL_IDENTITY
+    if args.resume and args.overwrite:
+        raise UsageError("--resume and --overwrite contradict each other; pick one.")
+    if args.resume:
+        if not partial.exists() or not ident_file.exists():
+            raise UsageError(f"--resume: no interrupted evaluation in {out}; run without --resume.")
+        if json.loads(ident_file.read_text()) != json.loads(json.dumps(identity)):
+            raise UsageError(
+                f"--resume: the policy, densities, episodes, seed bank or batch differ from those of the "
+                f"evaluation interrupted in {out}; resume with the same arguments, or --overwrite."
+            )
+    elif partial.exists() and not args.overwrite:
+        raise UsageError(
+            f"--out {str(out)!r} holds an interrupted evaluation ({PARTIAL_FILE}); pass --resume to "
+            "continue it, --overwrite to start again, or choose another directory."
+        )
     check_address(args.address)
-    return {"configs": configs, "policy": spec, "out": out}
+    return {"configs": configs, "policy": spec, "out": out, "identity": identity}
+
+
+PARTIAL_FILE = "episodes.partial.jsonl"  # finished jobs' records, one JSON line per job, as they end
+PARTIAL_IDENTITY = "episodes.partial.json"  # what the partial records are of (--resume compares it)
+
+
+def _read_partial(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Job key -> records of an interrupted evaluation; a torn last line (a crash mid-write) is
+    dropped, so that job runs again."""
+    done: dict[str, list[dict[str, Any]]] = {}
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[entry["job"]] = entry["records"]
+    return done
+
+
+def _json_value(value: Any) -> Any:
+    return value.item() if hasattr(value, "item") else str(value)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -217,10 +268,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
     configs, spec, out = plan["configs"], plan["policy"], plan["out"]
     started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / PARTIAL_FILE
+    done = _read_partial(partial) if args.resume else {}
+    if done:
+        print(f"resuming: {sum(len(r) for r in done.values())} finished episode(s) kept", file=sys.stderr)
+    else:
+        partial.write_text("")
+        write_json(out / PARTIAL_IDENTITY, plan["identity"])
+
+    def keep(key: str, recs: list[dict[str, Any]]) -> None:
+        with partial.open("a") as f:
+            f.write(json.dumps({"job": key, "records": recs}, default=_json_value) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
     ray = init_ray(args.address, num_cpus=max(args.workers, os.cpu_count() or 1))
     try:
         tasks = make_tasks(configs, args.episodes, args.seed)
-        records = run_tasks(spec, tasks, args.workers, progress=not args.no_progress, batch=args.batch)
+        records = run_tasks(
+            spec, tasks, args.workers, progress=not args.no_progress, batch=args.batch, done=done, on_job=keep
+        )
     finally:
         ray.shutdown()
     wall = time.perf_counter() - t0
@@ -250,6 +318,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     table = markdown_table(summary, spec.label)
     write_text(out / "summary.md", table)
     write_json(out / "run.json", meta)
+    partial.unlink()
+    (out / PARTIAL_IDENTITY).unlink()
     print(table)
     print(f"wall time {wall:.1f} s, {len(records)} episodes on {args.workers} worker(s); results in {out}/")
     return 0

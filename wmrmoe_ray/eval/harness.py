@@ -16,7 +16,8 @@ import json
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,56 +123,104 @@ def make_groups(tasks: Sequence[EpisodeTask], batch: int) -> list[list[EpisodeTa
     return groups
 
 
+def job_key(job: EpisodeTask | Sequence[EpisodeTask]) -> str:
+    """A job's identity (its episodes' env configs, seeds and indices): what a partial file records."""
+    tasks = job if isinstance(job, list | tuple) else [job]
+    return json.dumps(
+        [[json.dumps(t.env_config, sort_keys=True), t.seed, t.index] for t in tasks], sort_keys=True
+    )
+
+
 def run_tasks(
     policy: PolicySpec,
     tasks: Sequence[EpisodeTask],
     workers: int,
     progress: bool = True,
     batch: int = 1,
+    *,
+    done: dict[str, list[dict[str, Any]]] | None = None,
+    on_job: Callable[[str, list[dict[str, Any]]], None] | None = None,
+    max_job_retries: int = 3,
+    worker_cls: type = EpisodeWorker,
 ) -> list[dict[str, Any]]:
     """Run ``tasks`` on ``workers`` Ray actors (Ray must be initialised).
 
     ``batch`` > 1 runs a policy that has a batched form in groups of that many episodes
-    (module docstring); other policies run episode by episode whatever ``batch`` is.
+    (module docstring); other policies run episode by episode whatever ``batch`` is. Jobs (groups or
+    single episodes) are cut from ``tasks`` alone, so their keys (:func:`job_key`) are the same in
+    every run: ``done`` (key -> records, from an interrupted run) are not run again, and ``on_job``
+    is called with each job's records as it finishes (to write them at once). An actor that dies
+    (a lost node, a killed process) is replaced and its job runs again on the new one, at most
+    ``max_job_retries`` times per job; episodes are seeded, so the records are the same.
     """
     import ray
-    from ray.util import ActorPool
+    from ray.exceptions import RayActorError
     from tqdm import tqdm
 
-    actor_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(EpisodeWorker)
-    actors = [actor_cls.remote(policy) for _ in range(workers)]
-    pool = ActorPool(actors)
+    actor_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(worker_cls)
     if batch > 1 and policy.batches:
         jobs: list[Any] = make_groups(tasks, batch)
-
-        def submit(actor: Any, job: Any) -> Any:
-            return actor.run_group.remote(job)
+        method = "run_group"
     else:
         jobs = list(tasks)
-
-        def submit(actor: Any, job: Any) -> Any:
-            return actor.run.remote(job)
-
-    records: list[dict[str, Any]] = []
-    successes = 0
+        method = "run"
+    done = dict(done or {})
+    records: list[dict[str, Any]] = [r for key in map(job_key, jobs) if key in done for r in done[key]]
+    pending = deque(j for j, job in enumerate(jobs) if job_key(job) not in done)
+    actors = [actor_cls.remote(policy) for _ in range(max(1, min(workers, len(pending))))]
+    idle = list(actors)
+    inflight: dict[Any, tuple[Any, int]] = {}
+    retries: dict[int, int] = {}
+    successes = sum(bool(rec["success"]) for rec in records)
     bar = tqdm(
         total=len(tasks),
+        initial=len(records),
         desc=f"eval {policy.label}",
         unit="ep",
         file=sys.stderr,
         disable=not progress,
         dynamic_ncols=True,
     )
-    t0 = time.perf_counter()
+    t0, fresh = time.perf_counter(), 0
     try:
-        for result in pool.map_unordered(submit, jobs):
-            done = result if isinstance(result, list) else [result]
-            records.extend(done)
-            successes += sum(bool(rec["success"]) for rec in done)
-            bar.update(len(done))
+        while pending or inflight:
+            while idle and pending:
+                actor, j = idle.pop(), pending.popleft()
+                inflight[getattr(actor, method).remote(jobs[j])] = (actor, j)
+            (ref,), _ = ray.wait(list(inflight), num_returns=1)
+            actor, j = inflight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except RayActorError as exc:
+                retries[j] = retries.get(j, 0) + 1
+                if retries[j] > max_job_retries:
+                    raise RuntimeError(
+                        f"evaluation job {j} lost its actor {retries[j]} times (last: {exc}); stopping. "
+                        "Finished episodes are kept (wmrmoe eval --resume continues)."
+                    ) from None
+                lost = len(jobs[j]) if method == "run_group" else 1
+                print(
+                    f"eval: an actor died ({type(exc).__name__}); its {lost} episode(s) run again on a "
+                    "new actor",
+                    file=sys.stderr,
+                )
+                actors.remove(actor)
+                replacement = actor_cls.remote(policy)
+                actors.append(replacement)
+                idle.append(replacement)
+                pending.appendleft(j)
+                continue
+            idle.append(actor)
+            finished = result if isinstance(result, list) else [result]
+            if on_job is not None:
+                on_job(job_key(jobs[j]), finished)
+            records.extend(finished)
+            fresh += len(finished)
+            successes += sum(bool(rec["success"]) for rec in finished)
+            bar.update(len(finished))
             bar.set_postfix(
                 SR=f"{100.0 * successes / len(records):.1f}%",
-                eps_per_s=f"{len(records) / (time.perf_counter() - t0):.2f}",
+                eps_per_s=f"{fresh / (time.perf_counter() - t0):.2f}",
             )
     finally:
         bar.close()
