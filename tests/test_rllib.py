@@ -537,6 +537,29 @@ def test_sigterm_and_an_ignored_sigint_end_training_with_a_checkpoint(tmp_path):
     rows2 = pq.read_table(out / "results.parquet").to_pylist()
     assert len(rows2) > len(rows)
     assert [r["iteration"] for r in rows2] == list(range(1, len(rows2) + 1))
+    # SIGKILL (nothing saved on the way out), then --resume: rows, counters and lambda continue
+    # from the last checkpoint without a gap or a duplicate
+    proc, _ = _train_until_iterations(out, ["--resume", "--checkpoint-every", "2"], 3, sigint_ignored=False)
+    proc.kill()
+    proc.wait(timeout=60)
+    rows3 = pq.read_table(out / "results.parquet").to_pylist()
+    saved = torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)
+    proc, _ = _train_until_iterations(out, ["--resume"], 1, sigint_ignored=False)
+    try:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 130
+    finally:
+        proc.kill()
+    rows4 = pq.read_table(out / "results.parquet").to_pylist()
+    assert [r["iteration"] for r in rows4] == list(range(1, len(rows4) + 1))
+    assert len(rows4) > len(rows3)  # the resumed run added rows after the checkpoint's
+    assert [r["env_steps"] for r in rows4[: len(rows3)]] == [r["env_steps"] for r in rows3]
+    steps = [r["env_steps"] for r in rows4]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)  # no gap, no duplicate
+    # the counters go on from the checkpoint the killed run left
+    assert rows4[len(rows3)]["learner_updates"] >= rows3[-1]["learner_updates"]
+    assert rows4[len(rows3)]["env_steps"] > rows3[-1]["env_steps"]
+    assert float(saved["state_dict"]["lagrange_lambda"]) == pytest.approx(rows3[-1]["lambda"])
 
 
 def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray_local):
