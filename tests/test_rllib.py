@@ -600,3 +600,90 @@ def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray
         assert float(mod.lagrange_lambda) == lam
     finally:
         algo.stop()
+
+
+def _runner_actor(algo, rid):
+    return algo.env_runner_group._worker_manager._actors[rid]
+
+
+def test_a_killed_env_runner_is_restarted_and_samples_again(ray_local):
+    import time
+
+    import ray
+
+    algo = build(runners=2, cpus_per_runner=0.5, overlap_sampling=True)
+    try:
+        for _ in range(3):
+            algo.train()
+        group = algo.env_runner_group
+        victim = group.healthy_env_runner_ids()[0]
+        before = algo.fragments_from.get(victim, 0)
+        orphans = {i for i, src in algo.stager._source.items() if src == victim}
+        ray.kill(_runner_actor(algo, victim), no_restart=False)  # Ray restarts the process
+        t0 = time.time()
+        back = None
+        while time.time() - t0 < 60:
+            result = algo.train()  # never hangs: the other runner samples meanwhile
+            if result["wmrmoe/runner_restarts"] >= 1:  # its unfinished episodes dropped, not committed
+                assert not orphans & set(algo.stager._staged)
+            if algo.fragments_from.get(victim, 0) > before:
+                back = time.time() - t0
+                break
+        # well inside RLlib's default 60 s restart delay; the idle figure (docs/TRAINING.md "Env
+        # runner faults") is measured, not asserted: a loaded 2-core machine doubles it
+        assert back is not None and back < 40.0, back
+        print(f"killed env runner sampling again after {back:.1f} s")
+        assert result["wmrmoe/runner_restarts"] >= 1
+        assert group.num_healthy_remote_env_runners() == 2
+    finally:
+        algo.stop()
+
+
+def test_a_hung_env_runner_is_timed_out_and_restarted(ray_local):
+    import time
+
+    algo = build(runners=2, cpus_per_runner=0.5, overlap_sampling=True, sample_hang_timeout_s=3.0)
+    try:
+        algo.train()
+        group = algo.env_runner_group
+        victim = group.healthy_env_runner_ids()[0]
+
+        def hang(runner):
+            def sample(*a, **k):
+                time.sleep(3600)
+
+            runner.sample = sample
+
+        group.foreach_env_runner(hang, remote_worker_ids=[victim], local_env_runner=False)
+        t0 = time.time()
+        restarted = False
+        while time.time() - t0 < 90 and not restarted:
+            restarted = algo.train()["wmrmoe/runner_restarts"] >= 1
+        assert restarted, "the hung runner was never restarted"
+        before = algo.fragments_from.get(victim, 0)
+        for _ in range(10):
+            algo.train()
+            if algo.fragments_from.get(victim, 0) > before:
+                break
+        assert algo.fragments_from.get(victim, 0) > before  # the restarted process samples again
+    finally:
+        algo.stop()
+
+
+def test_all_env_runners_down_stops_training_with_a_message_not_a_spin(ray_local):
+    import time
+
+    import ray
+
+    algo = build(runners=1, cpus_per_runner=0.5, overlap_sampling=True, all_runners_down_timeout_s=3.0)
+    try:
+        algo.train()
+        ray.kill(_runner_actor(algo, algo.env_runner_group.healthy_env_runner_ids()[0]), no_restart=True)
+        wall, cpu = time.time(), time.process_time()
+        with pytest.raises(Exception, match="env runner\\(s\\) have been down"):
+            for _ in range(5):
+                algo.train()
+        assert time.time() - wall < 60
+        assert time.process_time() - cpu < 10  # waited, did not spin
+    finally:
+        algo.stop()

@@ -93,7 +93,15 @@ def fetch_first_ready(
     refs = [ref for ref, (t, _) in table.items() if t == tag]
     if refs:
         ray.wait(refs, num_returns=1, timeout=timeout_s)
+    else:  # no runner to wait for (all unhealthy): wait, do not spin
+        time.sleep(timeout_s)
     return group.fetch_ready_async_reqs(tags=tag, timeout_seconds=0.0)
+
+
+def in_flight(group: Any, tag: str) -> dict[Any, int]:
+    """``ref -> runner id`` of the requests with ``tag`` in flight (RLlib's private table, as above)."""
+    table = group._worker_manager._in_flight_req_to_actor_id
+    return {ref: actor_id for ref, (t, actor_id) in table.items() if t == tag}
 
 
 class WMRMoEConfig(AlgorithmConfig):
@@ -117,6 +125,17 @@ class WMRMoEConfig(AlgorithmConfig):
         # A planning env runner is slow; never drop its samples on a timeout (ANCHORS: RLlib's
         # default 60 s silently drops late samples). Ray's fault tolerance still restarts it.
         self.sample_timeout_s = None
+        # Fault tolerance, explicit (docs/TRAINING.md "Env runner faults"): Ray restarts a dead
+        # runner's process at once (RLlib passes max_restarts), RLlib brings it back into service
+        # before the next iteration, after 5 s where it died of an exception inside sample().
+        self.restart_failed_env_runners = True
+        self.max_num_env_runner_restarts = 1000
+        self.delay_between_env_runner_restarts_s = 5.0
+        self.env_runner_health_probe_timeout_s = 30.0
+        # pipelined sampling: a runner whose fragment takes longer than this is killed (and so
+        # restarted); None: never. With every runner down this long, training stops with a message.
+        self.sample_hang_timeout_s: float | None = 1800.0
+        self.all_runners_down_timeout_s = 300.0
         # RLlib syncs the runners' connector states after every iteration by a blocking call to
         # each runner, which waits for the fragment a pipelined runner is sampling (3.6 s per
         # iteration, the learner idle). Our connectors keep no state (no observation filter), so
@@ -137,10 +156,14 @@ class WMRMoEConfig(AlgorithmConfig):
         overlap_sampling: bool | Any = NotProvided,
         save_replay: bool | Any = NotProvided,
         learner_threads: int | Any | None = NotProvided,
+        sample_hang_timeout_s: float | Any | None = NotProvided,
+        all_runners_down_timeout_s: float | Any = NotProvided,
         **kwargs: Any,
     ) -> WMRMoEConfig:
         """``preset``: debug | cpu | paper; ``method``: nested overrides of :class:`MethodConfig`;
-        ``learner_threads``: the learner's torch threads (None: torch's default)."""
+        ``learner_threads``: the learner's torch threads (None: torch's default);
+        ``sample_hang_timeout_s``, ``all_runners_down_timeout_s``: pipelined sampling's fault
+        handling (``__init__``)."""
         super().training(**kwargs)
         if preset is not NotProvided:
             self.preset = preset
@@ -155,6 +178,10 @@ class WMRMoEConfig(AlgorithmConfig):
             self.save_replay = bool(save_replay)
         if learner_threads is not NotProvided:
             self.learner_threads = learner_threads
+        if sample_hang_timeout_s is not NotProvided:
+            self.sample_hang_timeout_s = sample_hang_timeout_s
+        if all_runners_down_timeout_s is not NotProvided:
+            self.all_runners_down_timeout_s = float(all_runners_down_timeout_s)
         return self
 
     @property
@@ -222,6 +249,9 @@ class WMRMoE(Algorithm):
         self._busy = {"sample_s": 0.0, "learn_s": 0.0, "wall_s": 0.0, "runner_s": 0.0, "span_s": 0.0}
         self._last_step_end: float | None = None  # pipelined runners sample between iterations too
         self._recent_disc_cost: list[float] = []
+        self._sent: dict[Any, tuple[int, float]] = {}  # fragment request -> (runner id, sent at)
+        self._restarts = 0  # env runners brought back into service
+        self.fragments_from: dict[int, int] = {}  # runner id -> fragments received (pipelined)
         self.replay_restored = False  # set_state: the checkpoint held the replay's rows
         # where a long catch-up reports (``wmrmoe train`` prints to stderr unless --quiet)
         self.progress: Callable[[str], None] | None = None
@@ -232,7 +262,7 @@ class WMRMoE(Algorithm):
         cfg = self.method_cfg
         runners = self.env_runner_group.num_remote_env_runners()
         if self.config.overlap_sampling and runners > 0:
-            episodes, sample_s, runner_s = self._collect_ready()
+            by_runner, sample_s, runner_s = self._collect_ready()
         else:
             t0 = time.perf_counter()
             episodes, runner_metrics = synchronous_parallel_sample(
@@ -247,7 +277,8 @@ class WMRMoE(Algorithm):
             # this is an upper bound of their busy time (the slowest runner sets the wait)
             runner_s = sample_s * max(runners, 1)
             self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
-        new_steps = self.stager.add_chunks(episodes)
+            by_runner = [(None, episodes)]
+        new_steps = sum(self.stager.add_chunks(eps, source=rid) for rid, eps in by_runner)
         self._env_steps += new_steps
         for ep in self.stager.pop_finished():
             self._recent_disc_cost = ([*self._recent_disc_cost, ep["discounted_cost"]])[-100:]
@@ -304,6 +335,8 @@ class WMRMoE(Algorithm):
             {
                 "wmrmoe/env_steps": self._env_steps,
                 "wmrmoe/learner_updates": self._updates_done,
+                "wmrmoe/runner_restarts": self._restarts,
+                "wmrmoe/staged_episodes": self.stager.staged_episodes,
                 "wmrmoe/replay_steps": len(self.replay),
                 "wmrmoe/replay_bytes_per_step": self.replay.bytes_per_step,
                 "wmrmoe/updates_this_iter": max(owed, 0),
@@ -331,9 +364,10 @@ class WMRMoE(Algorithm):
         group.foreach_env_runner_async(_env_steps_setter(self._env_steps), tag=STEPS_TAG)
 
     # -- overlapped sampling -------------------------------------------------------------
-    def _collect_ready(self) -> tuple[list[Any], float, float]:
+    def _collect_ready(self) -> tuple[list[tuple[int | None, list[Any]]], float, float]:
         """The fragments that are ready (waiting for at least one); their runners sample on at once.
-        Returns the episodes, the seconds waited and the seconds the runners took to sample them.
+        Returns ``(runner id, episodes)`` pairs, the seconds waited and the seconds the runners took
+        to sample them.
 
         Idle runners are asked before the wait (:func:`fetch_first_ready`; a restarted runner is
         asked again on the next try) and, those that just returned, after it.
@@ -341,19 +375,81 @@ class WMRMoE(Algorithm):
         group = self.env_runner_group
         t0 = time.perf_counter()
         results: list[Any] = []
+        down_since: float | None = None
         while not results:
+            self._stop_hung_runners(group)
             results = fetch_first_ready(group, _sample_with_metrics, SAMPLE_TAG)
+            self._note_requests(group)
+            if results or group.num_healthy_remote_env_runners() > 0:
+                down_since = None
+                continue
+            # every runner is down (a lost node?): bring back what Ray restarted, bounded
+            if self.restore_env_runners(group):
+                continue
+            now = time.perf_counter()
+            if down_since is None:
+                down_since = now
+                if self.progress is not None:
+                    self.progress(
+                        f"all {group.num_remote_env_runners()} env runner(s) are down; waiting up to "
+                        f"{self.config.all_runners_down_timeout_s:.0f} s for Ray to restart them"
+                    )
+            elif now - down_since > self.config.all_runners_down_timeout_s:
+                raise RuntimeError(
+                    f"all {group.num_remote_env_runners()} env runner(s) have been down for "
+                    f"{now - down_since:.0f} s (a lost node, or a runner that fails at start); training "
+                    "stops. Check the cluster (`ray status`) and the runners' logs, then --resume."
+                )
         group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
+        self._note_requests(group)
         sample_s = time.perf_counter() - t0
-        episodes: list[Any] = []
+        by_runner: list[tuple[int | None, list[Any]]] = []
         runner_metrics = []
         runner_s = 0.0
-        for _, (eps, metrics, seconds) in results:
-            episodes.extend(eps)
+        for runner_id, (eps, metrics, seconds) in results:
+            by_runner.append((runner_id, eps))
+            self.fragments_from[runner_id] = self.fragments_from.get(runner_id, 0) + 1
             runner_metrics.append(metrics)
             runner_s += seconds
         self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
-        return episodes, sample_s, runner_s
+        return by_runner, sample_s, runner_s
+
+    def _note_requests(self, group: Any) -> None:
+        """Remember when each in-flight fragment request was sent (for the hang timeout)."""
+        now = time.perf_counter()
+        live = in_flight(group, SAMPLE_TAG)
+        self._sent = {ref: self._sent.get(ref, (rid, now)) for ref, rid in live.items()}
+
+    def _stop_hung_runners(self, group: Any) -> None:
+        """Kill a runner whose fragment has taken longer than ``sample_hang_timeout_s``: its request
+        fails, RLlib takes it out of service, Ray restarts its process and the next iteration's
+        restore brings it back (its staged episodes dropped, :meth:`restore_env_runners`)."""
+        limit = self.config.sample_hang_timeout_s
+        if limit is None:
+            return
+        now = time.perf_counter()
+        for ref, (rid, sent) in list(self._sent.items()):
+            if now - sent > limit:
+                actor = group._worker_manager._actors.get(rid)
+                if actor is not None:
+                    if self.progress is not None:
+                        self.progress(f"env runner {rid}: no fragment for {now - sent:.0f} s; restarting it")
+                    ray.kill(actor, no_restart=False)
+                del self._sent[ref]
+
+    def restore_env_runners(self, env_runner_group: Any) -> list[int]:
+        """RLlib's restore, then the restored runners' staged chunks are dropped: the episodes
+        they were sampling died with them and never end (none is committed half)."""
+        restored = super().restore_env_runners(env_runner_group)
+        if env_runner_group is self.env_runner_group:
+            for rid in restored:
+                dropped = self.stager.drop_source(rid)
+                self._restarts += 1
+                if self.progress is not None:
+                    self.progress(
+                        f"env runner {rid} restarted; {dropped} unfinished episode(s) of it dropped"
+                    )
+        return restored
 
     def _learner_lambda(self) -> float:
         learner = getattr(self.learner_group, "_learner", None)

@@ -33,14 +33,27 @@ class EpisodeStager:
         self.replay = replay
         self.gamma_c = gamma_c
         self._staged: dict[str, dict[str, list[np.ndarray]]] = {}
+        self._source: dict[str, Any] = {}  # episode id -> the env runner that sampled it
         self.finished: list[dict[str, float]] = []
 
-    def add_chunks(self, chunks: Iterable[Any]) -> int:
-        """Stage every chunk; returns the number of env steps they add."""
+    def add_chunks(self, chunks: Iterable[Any], source: Any = None) -> int:
+        """Stage every chunk (sampled by env runner ``source``, if known); returns the number of env
+        steps they add."""
         steps = 0
         for ep in chunks:
             steps += self._add(ep)
+            if ep.id_ in self._staged:
+                self._source[ep.id_] = source
         return steps
+
+    def drop_source(self, source: Any) -> int:
+        """Drop the staged, unfinished episodes of env runner ``source`` (it died: they never end);
+        returns how many. Nothing of them reaches the replay, so no episode is committed half."""
+        ids = [i for i, s in self._source.items() if s == source and i in self._staged]
+        for i in ids:
+            del self._staged[i]
+            del self._source[i]
+        return len(ids)
 
     def pop_finished(self) -> list[dict[str, float]]:
         out, self.finished = self.finished, []
@@ -99,6 +112,7 @@ class EpisodeStager:
             batch = {k: np.stack(v) for k, v in rows.items()}
             self.replay.add_episode(batch)
             del self._staged[ep.id_]
+            self._source.pop(ep.id_, None)
             disc = self.gamma_c ** np.arange(len(batch["cost"]) - 1)
             self.finished.append(
                 {
