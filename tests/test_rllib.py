@@ -675,12 +675,14 @@ def test_all_env_runners_down_stops_training_with_a_message_not_a_spin(ray_local
 
     import ray
 
+    from wmrmoe_ray.rllib.algorithm import RunnersDownError
+
     algo = build(runners=1, cpus_per_runner=0.5, overlap_sampling=True, all_runners_down_timeout_s=3.0)
     try:
         algo.train()
         ray.kill(_runner_actor(algo, algo.env_runner_group.healthy_env_runner_ids()[0]), no_restart=True)
         wall, cpu = time.time(), time.process_time()
-        with pytest.raises(Exception, match="env runner\\(s\\) have been down"):
+        with pytest.raises(RunnersDownError, match="env runner\\(s\\) have been down"):
             for _ in range(5):
                 algo.train()
         assert time.time() - wall < 60

@@ -501,12 +501,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             )
         return 130
     except Exception as exc:
+        from wmrmoe_ray.rllib.algorithm import RunnersDownError
         from wmrmoe_ray.rllib.learner import NonFiniteLossError
 
-        cause = exc if isinstance(exc, NonFiniteLossError) else getattr(exc, "cause", None)
-        if not isinstance(cause, NonFiniteLossError) or algo is None:
+        stops = (NonFiniteLossError, RunnersDownError)
+        cause = exc if isinstance(exc, stops) else getattr(exc, "cause", None)
+        if not isinstance(cause, stops) or algo is None:
             raise
-        _save(algo, ckpt, out, rows)  # the skipped updates applied nothing: the state is sound
+        _save(algo, ckpt, out, rows)  # skipped updates applied nothing; no runner, nothing sampled
         print(f"wmrmoe train: {cause}\ncheckpoint and results saved in {out}.", file=sys.stderr)
         return 1
     finally:

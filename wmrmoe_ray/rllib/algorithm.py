@@ -104,6 +104,10 @@ def in_flight(group: Any, tag: str) -> dict[Any, int]:
     return {ref: actor_id for ref, (t, actor_id) in table.items() if t == tag}
 
 
+class RunnersDownError(RuntimeError):
+    """Every env runner stayed down for ``all_runners_down_timeout_s`` (pipelined sampling)."""
+
+
 class WMRMoEConfig(AlgorithmConfig):
     """RLlib config of WM-RMoE. The method's settings are one strict section: ``method``."""
 
@@ -395,7 +399,7 @@ class WMRMoE(Algorithm):
                         f"{self.config.all_runners_down_timeout_s:.0f} s for Ray to restart them"
                     )
             elif now - down_since > self.config.all_runners_down_timeout_s:
-                raise RuntimeError(
+                raise RunnersDownError(
                     f"all {group.num_remote_env_runners()} env runner(s) have been down for "
                     f"{now - down_since:.0f} s (a lost node, or a runner that fails at start); training "
                     "stops. Check the cluster (`ray status`) and the runners' logs, then --resume."
