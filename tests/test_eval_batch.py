@@ -155,3 +155,22 @@ def test_eval_cli_names_a_bad_planner_option(checkpoint, tmp_path, capsys):
     assert main([*argv, "--batch", "0"]) == 2
     assert "--batch 0" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_checkpoint_travels_with_its_spec_so_actors_need_no_shared_disk(tmp_path):
+    """An eval actor on a node that cannot see the driver's disk builds the policy from the bytes
+    its spec carries (``with_payload``), the same policy as from the file."""
+    import shutil
+
+    (tmp_path / "run").mkdir()
+    src = write_debug_checkpoint(tmp_path / "run", 0.3, ENV)
+    spec = resolve(str(src))
+    carried = spec.with_payload()
+    assert carried.payload and carried == spec  # the bytes do not change what the spec is
+    cfg = env_cfg("medium")
+    from_disk = without_wall(run_episode(HighwayCMDPEnv(cfg), spec.build(cfg), 7))
+    shutil.move(str(src), str(tmp_path / "elsewhere"))  # the path no longer exists here
+    with pytest.raises((ValueError, OSError)):
+        spec.build(cfg)
+    assert without_wall(run_episode(HighwayCMDPEnv(cfg), carried.build(cfg), 7)) == from_disk
+    assert carried.batches and carried.build_batch(cfg) is not None

@@ -16,7 +16,7 @@ import torch
 from wmrmoe_ray.core.experts import EXPERT_NAMES
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
-from wmrmoe_ray.rllib.policy_file import POLICY_FILE, load_policy_payload
+from wmrmoe_ray.rllib.policy_file import POLICY_FILE, is_preloaded, load_policy_payload
 
 
 def build_agent(
@@ -158,8 +158,9 @@ class CheckpointPolicy:
 
 
 def resolve_checkpoint_dir(path: str) -> str:
-    """A checkpoint directory, or a run directory whose ``checkpoint/`` is one."""
-    if os.path.isfile(os.path.join(path, POLICY_FILE)):
+    """A checkpoint directory, or a run directory whose ``checkpoint/`` is one (its policy file on
+    disk, or preloaded: rllib/policy_file.py)."""
+    if is_preloaded(path) or os.path.isfile(os.path.join(path, POLICY_FILE)):
         return path
     inner = os.path.join(path, "checkpoint")
     if os.path.isfile(os.path.join(inner, POLICY_FILE)):
@@ -168,6 +169,8 @@ def resolve_checkpoint_dir(path: str) -> str:
 
 
 def _is_checkpoint(path: str) -> bool:
+    if is_preloaded(path):
+        return True
     return os.path.isdir(path) and os.path.isfile(os.path.join(resolve_checkpoint_dir(path), POLICY_FILE))
 
 

@@ -158,6 +158,7 @@ def run_tasks(
     from tqdm import tqdm
 
     actor_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(worker_cls)
+    policy = policy.with_payload()  # actors on other nodes get the checkpoint through Ray, not a path
     if batch > 1 and policy.batches:
         jobs: list[Any] = make_groups(tasks, batch)
         method = "run_group"

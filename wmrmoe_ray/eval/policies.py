@@ -54,6 +54,25 @@ class PolicySpec:
     name: str  # registry name, or "checkpoint"
     path: str | None = None  # checkpoint path when name == "checkpoint"
     options: dict[str, Any] = field(default_factory=dict)
+    # the checkpoint's policy file, carried to remote actors (with_payload): they need no shared disk
+    payload: bytes | None = field(default=None, repr=False, compare=False)
+
+    def with_payload(self) -> PolicySpec:
+        """This spec with its checkpoint's policy file read into it (in the driver; other policies
+        are returned as they are)."""
+        if self.name != "checkpoint" or self.payload is not None:
+            return self
+        from wmrmoe_ray.eval.checkpoint_policy import resolve_checkpoint_dir
+        from wmrmoe_ray.rllib.policy_file import read_policy_bytes
+
+        data = read_policy_bytes(resolve_checkpoint_dir(self.path or ""))
+        return PolicySpec(name=self.name, path=self.path, options=self.options, payload=data)
+
+    def _preload(self) -> None:
+        if self.payload is not None:
+            from wmrmoe_ray.rllib.policy_file import preload
+
+            preload(self.path or "", self.payload)
 
     @property
     def label(self) -> str:
@@ -67,6 +86,7 @@ class PolicySpec:
         return f"wm-rmoe:{os.path.basename(path)}{suffix}"
 
     def build(self, env_cfg: CMDPConfig) -> Policy:
+        self._preload()
         if self.name == "checkpoint":
             loader = _resolve_loader(self.path or "")
             return loader(self.path or "", env_cfg, self.options)
@@ -76,12 +96,14 @@ class PolicySpec:
         """The batched form of this policy, or None if it has none (it then runs episode by episode)."""
         if self.name != "checkpoint":
             return None
+        self._preload()
         batch_loader = _resolve_batch_loader(self.path or "")
         return None if batch_loader is None else batch_loader(self.path or "", env_cfg, dict(self.options))
 
     @property
     def batches(self) -> bool:
         """Whether :meth:`build_batch` gives a batched policy."""
+        self._preload()
         return self.name == "checkpoint" and _resolve_batch_loader(self.path or "") is not None
 
 

@@ -7,12 +7,32 @@ read with ``torch.load(weights_only=True)``, which is what ``wmrmoe eval`` uses.
 
 from __future__ import annotations
 
+import io
 import os
 from typing import Any
 
 import torch
 
 POLICY_FILE = "wmrmoe_policy.pt"
+
+# checkpoint directory -> its policy file's bytes, where they came through Ray (an eval actor on a
+# node that cannot see the driver's disk): load_policy_payload reads these before the disk
+_PRELOADED: dict[str, bytes] = {}
+
+
+def read_policy_bytes(path: str) -> bytes:
+    """The bytes of ``path/wmrmoe_policy.pt`` (in the driver, to send them to remote actors)."""
+    with open(os.path.join(path, POLICY_FILE), "rb") as f:
+        return f.read()
+
+
+def preload(path: str, data: bytes) -> None:
+    """Make ``path``'s policy file available in this process without its disk (:data:`_PRELOADED`)."""
+    _PRELOADED[os.path.normpath(path)] = data
+
+
+def is_preloaded(path: str) -> bool:
+    return os.path.normpath(path) in _PRELOADED
 
 
 def save_policy(
@@ -33,10 +53,12 @@ def save_policy(
 
 def load_policy_payload(path: str) -> dict[str, Any]:
     file = os.path.join(path, POLICY_FILE)
-    if not os.path.isfile(file):
+    data = _PRELOADED.get(os.path.normpath(path))
+    if data is None and not os.path.isfile(file):
         raise ValueError(f"{path!r} holds no {POLICY_FILE}; pass a checkpoint written by `wmrmoe train`.")
     try:
-        payload = torch.load(file, map_location="cpu", weights_only=True)
+        source = io.BytesIO(data) if data is not None else file
+        payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated or corrupt file
         raise ValueError(f"{file!r} is corrupt or unreadable ({exc}); use another checkpoint.") from None
     if not isinstance(payload, dict) or payload.get("format") != "wmrmoe_policy/1":
