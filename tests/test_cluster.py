@@ -229,6 +229,8 @@ def test_smoke_sweep_by_job_submit_runs_env_runners_on_both_nodes(cluster, tmp_p
         "runners.num_env_runners=2",
         "--set",
         "runners.rollout_resource=rollout",
+        "--storage",  # both loopback nodes see this machine's disk: a shared filesystem
+        str(tmp_path / "storage"),
     ]
     proc = subprocess.run(cmd, env=cluster["env"], capture_output=True, text=True, timeout=900, cwd=REPO)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]

@@ -167,3 +167,20 @@ def test_a_failed_trial_is_reported_and_the_others_kept():
     assert [t["trial_id"] for t in trials] == ["train_trial_a", "train_trial_b"]
     assert not trials[0].get("failed") and trials[0]["checkpoint"].endswith("checkpoint_000001")
     assert trials[1]["failed"] and trials[1]["error"].startswith("RuntimeError: boom")
+
+
+def test_a_multi_node_sweep_needs_storage_every_node_reaches():
+    from types import SimpleNamespace
+
+    from wmrmoe_ray.cli import UsageError
+    from wmrmoe_ray.tune.command import _check_storage
+    from wmrmoe_ray.tune.sweep import is_uri
+
+    two = SimpleNamespace(nodes=lambda: [{"Alive": True}, {"Alive": True}, {"Alive": False}])
+    one = SimpleNamespace(nodes=lambda: [{"Alive": True}])
+    with pytest.raises(UsageError, match=r"2 nodes.*--storage"):
+        _check_storage(None, two)
+    _check_storage("s3://bucket/sweeps", two)
+    _check_storage("/mnt/nfs/sweeps", two)
+    _check_storage(None, one)
+    assert is_uri("s3://b/p") and is_uri("gs://b") and not is_uri("/mnt/nfs/x")

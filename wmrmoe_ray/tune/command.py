@@ -25,6 +25,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sweep in --out")
     p.add_argument("--address", default=None, help="Ray cluster (host:port or auto); default: local")
     p.add_argument("--out", default=None, help="output directory (default: runs/<name>)")
+    p.add_argument(
+        "--storage",
+        default=None,
+        help="where Tune keeps trial checkpoints: a URI every node reaches (s3://bucket/path, "
+        "gs://...) or a path on a filesystem shared by every node (NFS); default: --out/tune on this "
+        "machine, refused on a cluster of several nodes (README 'On a cluster')",
+    )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evaluation workers")
     p.add_argument(
         "--set",
@@ -53,7 +60,8 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
     has_outputs = (out / "sweep.json").exists() or (out / "tune").exists()
     if args.resume and args.overwrite:
         raise UsageError("--resume and --overwrite contradict each other; pick one.")
-    if args.resume and spec.kind == "train" and not (out / "tune" / spec.name).exists():
+    local_exp = args.storage is None and (out / "tune" / spec.name).exists()
+    if args.resume and spec.kind == "train" and args.storage is None and not local_exp:
         raise UsageError(f"--resume: no sweep to continue in {out}; run without --resume to start one.")
     if has_outputs and not (args.resume or args.overwrite):
         raise UsageError(
@@ -119,6 +127,19 @@ def _check_same_spec(out: Path, spec: Any) -> None:
         )
 
 
+def _check_storage(storage: str | None, ray: Any) -> None:
+    """A local storage path works on one node only: a trial on another node could not persist its
+    checkpoints there (Ray Tune syncs nothing to the head). Refuse before any trial starts."""
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    if storage is None and len(nodes) > 1:
+        raise UsageError(
+            f"the cluster has {len(nodes)} nodes and the sweep's checkpoints would go to --out on this "
+            "node only, which trials on the other nodes cannot write; pass --storage with a URI every "
+            "node reaches (s3://bucket/path, gs://bucket/path) or a path on a filesystem shared by "
+            "every node (e.g. NFS mounted at the same place)."
+        )
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     from wmrmoe_ray.cluster import init_ray
     from wmrmoe_ray.tune.sweep import run_sweep
@@ -142,6 +163,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         write_json(out / SPEC_FILE, json.loads(json.dumps(spec_dict(spec), default=str)))
     ray = init_ray(args.address, num_cpus=os.cpu_count() or 1)
     try:
+        if spec.kind == "train":
+            _check_storage(args.storage, ray)
         meta = run_sweep(
             spec,
             out,
@@ -149,6 +172,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
             workers=args.workers,
             progress=not args.no_progress,
             smoke=args.smoke,
+            storage=args.storage,
         )
     finally:
         ray.shutdown()

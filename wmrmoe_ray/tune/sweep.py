@@ -42,17 +42,24 @@ def trial_resources(spec: SweepSpec) -> Any:
     return tune.PlacementGroupFactory([{"CPU": 1.0}] + [runner] * spec.runners.num_env_runners)
 
 
+def is_uri(storage: str) -> bool:
+    return "://" in storage
+
+
 def run_train_sweep(
-    spec: SweepSpec, out: Path, *, resume: bool, progress: bool = True
+    spec: SweepSpec, out: Path, *, resume: bool, progress: bool = True, storage: str | None = None
 ) -> list[dict[str, Any]]:
-    """Fit (or resume) the Tune experiment; returns one dict per trial with its final checkpoint."""
+    """Fit (or resume) the Tune experiment; returns one dict per trial with its final checkpoint
+    (a local path: from a URI ``storage`` each final checkpoint is downloaded under ``out``)."""
     from ray import tune
 
     from wmrmoe_ray.tune.trial import train_trial
 
-    storage = (out / "tune").resolve()
+    root: Any = (out / "tune").resolve() if storage is None else storage
+    if storage is not None and not is_uri(storage):
+        root = Path(storage).resolve()
     trainable = tune.with_resources(train_trial, trial_resources(spec))
-    exp_dir = storage / spec.name
+    exp_dir: Any = f"{str(root).rstrip('/')}/{spec.name}" if is_uri(str(root)) else root / spec.name
     if resume:
         if not tune.Tuner.can_restore(str(exp_dir)):
             raise FileNotFoundError(
@@ -72,13 +79,29 @@ def run_train_sweep(
             ),
             run_config=tune.RunConfig(
                 name=spec.name,
-                storage_path=str(storage),
+                storage_path=str(root),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
                 failure_config=tune.FailureConfig(max_failures=1),
                 verbose=1 if progress else 0,
             ),
         )
-    return collect_trials(tuner.fit())
+    trials = collect_trials(tuner.fit())
+    if storage is not None and is_uri(storage):
+        _download_final_checkpoints(trials, out)
+    return trials
+
+
+def _download_final_checkpoints(trials: list[dict[str, Any]], out: Path) -> None:
+    """Each trial's final checkpoint from the storage URI to ``out/checkpoints/<trial>`` (the
+    harness reads a local directory and sends the policy to its actors through Ray)."""
+    from ray import tune
+
+    for trial in trials:
+        if trial.get("checkpoint") and not trial.get("failed"):
+            local = out / "checkpoints" / trial["trial_id"]
+            if not local.exists():
+                tune.Checkpoint(trial["checkpoint"]).to_directory(str(local))
+            trial["checkpoint"] = str(local)
 
 
 def search_algorithm(spec: SweepSpec) -> Any:
@@ -193,7 +216,14 @@ def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = Tr
 
 
 def run_sweep(
-    spec: SweepSpec, out: Path, *, resume: bool, workers: int, progress: bool = True, smoke: bool = False
+    spec: SweepSpec,
+    out: Path,
+    *,
+    resume: bool,
+    workers: int,
+    progress: bool = True,
+    smoke: bool = False,
+    storage: str | None = None,
 ) -> dict[str, Any]:
     """The whole sweep (Ray must be initialised); writes the outputs listed in the module doc."""
     from wmrmoe_ray.report.sweep_table import aggregate_cells, best_and_front, check_criteria, sweep_markdown
@@ -204,7 +234,7 @@ def run_sweep(
         trials: list[dict[str, Any]] = []
         records = run_eval_sweep(spec, out, workers, progress)
     else:
-        trials = run_train_sweep(spec, out, resume=resume, progress=progress)
+        trials = run_train_sweep(spec, out, resume=resume, progress=progress, storage=storage)
         records = evaluate_trials(spec, out, trials, workers, progress)
     cells = aggregate_cells(records)
     criteria = check_criteria(spec, cells)
