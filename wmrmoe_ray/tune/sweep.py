@@ -88,19 +88,20 @@ def run_train_sweep(
     trials = collect_trials(tuner.fit())
     if storage is not None and is_uri(storage):
         _download_final_checkpoints(trials, out)
+    for trial in trials:
+        trial.pop("_checkpoint", None)
     return trials
 
 
 def _download_final_checkpoints(trials: list[dict[str, Any]], out: Path) -> None:
     """Each trial's final checkpoint from the storage URI to ``out/checkpoints/<trial>`` (the
     harness reads a local directory and sends the policy to its actors through Ray)."""
-    from ray import tune
-
     for trial in trials:
-        if trial.get("checkpoint") and not trial.get("failed"):
+        ckpt = trial.get("_checkpoint")
+        if ckpt is not None and not trial.get("failed"):
             local = out / "checkpoints" / trial["trial_id"]
             if not local.exists():
-                tune.Checkpoint(trial["checkpoint"]).to_directory(str(local))
+                ckpt.to_directory(str(local))
             trial["checkpoint"] = str(local)
 
 
@@ -137,6 +138,7 @@ def collect_trials(grid: Any) -> list[dict[str, Any]]:
                 "trial_id": os.path.basename(result.path),
                 "cell": cell,
                 "checkpoint": result.checkpoint.path if result.checkpoint else None,
+                "_checkpoint": result.checkpoint,  # the Checkpoint (its filesystem too), not saved
                 "metrics": {
                     k: result.metrics.get(k)
                     for k in ("env_steps", "SR", "AER", "AEC", "lambda", "runner_nodes", "wall_s")
