@@ -72,7 +72,8 @@ def test_a_smoke_sweep_keeps_its_checkpoints_in_s3(s3, tmp_path):
         "infos = fs.get_file_info(f.FileSelector('sweeps/smoke', recursive=True))\n"
         "print(json.dumps([i.path for i in infos]))\n"
     )
-    found = subprocess.run([sys.executable, "-c", listing], env=s3, capture_output=True, text=True, check=True)
+    found = subprocess.run([sys.executable, "-c", listing], env=s3, capture_output=True, text=True)
+    assert found.returncode == 0, found.stderr[-2000:]
     paths = json.loads(found.stdout)
     assert any(p.endswith("wmrmoe_manifest.json") for p in paths)
     assert any(p.endswith("wmrmoe_policy.pt") for p in paths)
