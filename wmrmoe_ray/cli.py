@@ -21,7 +21,7 @@ from typing import Any
 import yaml
 
 from wmrmoe_ray.cluster import ClusterError
-from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
 from wmrmoe_ray.eval.harness import DEFAULT_BATCH as DEFAULT_EVAL_BATCH
 from wmrmoe_ray.eval.outputs import OutputExistsError
 
@@ -70,13 +70,6 @@ def load_config_file(
     if not isinstance(data, dict):
         raise UsageError(f"{flag} {path!r} must hold a mapping of {what}.")
     return data
-
-
-def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def versions() -> dict[str, str]:

@@ -18,8 +18,6 @@ is not the method.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import difflib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -34,7 +32,7 @@ from wmrmoe_ray.core.router import Router, RouterConfig
 from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
 from wmrmoe_ray.core.sac_lag import ExpertConfig, LongTermExpert
 from wmrmoe_ray.core.safety import SafetyLayerConfig, migrate_saved, moved_key_hint
-from wmrmoe_ray.core.strict_config import ConfigError, check_range, from_mapping, to_dict
+from wmrmoe_ray.core.strict_config import ConfigError, check_range, deep_merge, from_mapping, to_dict
 from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
 
 
@@ -182,25 +180,13 @@ class MethodConfig:
             near = difflib.get_close_matches(name, list(PRESETS), n=1, cutoff=0.4)
             hint = f" Did you mean {near[0]!r}?" if near else ""
             raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}.{hint}")
-        return MethodConfig.from_dict(_merge(PRESETS[name], overrides or {}))
+        return MethodConfig.from_dict(deep_merge(PRESETS[name], overrides or {}))
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
 
     def replace(self, **changes: Any) -> MethodConfig:
-        return MethodConfig.from_dict(_merge(self.to_dict(), changes))
-
-
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(dict(base))
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _merge(out[k], v)
-        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
-            out[k] = to_dict(v)
-        else:
-            out[k] = v
-    return out
+        return MethodConfig.from_dict(deep_merge(self.to_dict(), changes))
 
 
 class MethodParts(NamedTuple):

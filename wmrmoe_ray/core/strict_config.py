@@ -161,3 +161,19 @@ def check_interval(
         raise ConfigError(f"{name}={list(pair)} must be ordered [low, high].")
     check_range(f"{name}[0]", a, lo, hi)
     check_range(f"{name}[1]", b, lo, hi)
+
+
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` merged in, key by key at every depth (a copy: neither is changed); a
+    dataclass value in ``over`` is merged as its dict (:func:`to_dict`)."""
+    import copy
+
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            out[k] = to_dict(v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out

@@ -19,7 +19,7 @@ from typing import Any, Literal
 import yaml
 
 from wmrmoe_ray.core.config import MethodConfig
-from wmrmoe_ray.core.strict_config import ConfigError, check_range, from_mapping, to_dict
+from wmrmoe_ray.core.strict_config import ConfigError, check_range, deep_merge, from_mapping, to_dict
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor
 
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -164,15 +164,15 @@ class SweepSpec:
 
 def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[MethodConfig, CMDPConfig]:
     """The method and env configs of one cell (strict; raises ConfigError naming the key)."""
-    method = _merge({}, spec.method)
+    method = deep_merge({}, spec.method)
     env = dict(spec.env)
     for key, value in cell.items():
         if key == "ablation":
-            method = _merge(method, ABLATIONS[value])
+            method = deep_merge(method, ABLATIONS[value])
         elif key.startswith("env."):
             env[key[4:]] = value
         else:
-            method = _merge(method, _nest(key, value))
+            method = deep_merge(method, _nest(key, value))
     return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
 
 
@@ -185,13 +185,6 @@ def _nest(path: str, value: Any) -> dict[str, Any]:
     out: Any = value
     for part in reversed(path.split(".")):
         out = {part: out}
-    return out
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -213,8 +206,8 @@ def load_spec(
         smoke_over = data.get("smoke") or {}
         if not isinstance(smoke_over, dict):
             raise ConfigError(f"{path}: smoke: must be a mapping of overrides.")
-        data = _merge(data, smoke_over)
-    data = _merge(data, overrides or {})
+        data = deep_merge(data, smoke_over)
+    data = deep_merge(data, overrides or {})
     try:
         spec = from_mapping(SweepSpec, data)
     except ConfigError as exc:
