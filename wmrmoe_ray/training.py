@@ -48,6 +48,8 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "critic_loss": ("learners", "default_policy", "critic/loss"),
     "router_loss": ("learners", "default_policy", "router/loss"),
     "skipped_updates": ("learners", "default_policy", "learner/skipped_updates"),
+    "runner_restarts": ("wmrmoe/runner_restarts",),
+    "staged_episodes": ("wmrmoe/staged_episodes",),
     "sample_s": ("wmrmoe/sample_s",),
     "learn_s": ("wmrmoe/learn_s",),
     "iter_s": ("wmrmoe/iter_s",),
