@@ -238,7 +238,9 @@ def test_a_killed_eval_actor_reruns_its_episodes_and_the_records_are_unchanged(r
 def test_an_interrupted_eval_resumes_and_gives_an_undisturbed_runs_records(tmp_path):
     import signal
 
-    args = ["eval", "--policy", "idm-mobil", "--episodes", "6", "--workers", "1", "--no-progress", *TINY]
+    # 30 episodes of 10 s (about 0.3 s each): the run is still going when two of them are written
+    slow = ["--set", "vehicles_count=6", "--set", "duration=10.0"]
+    args = ["eval", "--policy", "idm-mobil", "--episodes", "30", "--workers", "1", "--no-progress", *slow]
     out = tmp_path / "ev"
     proc = subprocess.Popen(
         [sys.executable, "-m", "wmrmoe_ray.cli", *args, "--out", str(out)],
@@ -251,11 +253,12 @@ def test_an_interrupted_eval_resumes_and_gives_an_undisturbed_runs_records(tmp_p
     while time.time() < deadline and proc.poll() is None:
         if partial.exists() and len(partial.read_text().splitlines()) >= 2:
             break
-        time.sleep(0.2)
+        time.sleep(0.05)
+    assert proc.poll() is None, "the evaluation ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=120)
     kept = len(partial.read_text().splitlines())
-    assert 2 <= kept < 6 and not (out / "episodes.parquet").exists(), kept
+    assert 2 <= kept < 30 and not (out / "episodes.parquet").exists(), kept
     again, _ = run_cli(*args, "--out", str(out))
     assert again.returncode == 2 and "--resume" in again.stderr  # never silently restarts
     resumed, _ = run_cli(*args, "--out", str(out), "--resume")
