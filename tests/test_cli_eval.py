@@ -236,29 +236,23 @@ def test_a_killed_eval_actor_reruns_its_episodes_and_the_records_are_unchanged(r
 
 @pytest.mark.ray
 def test_an_interrupted_eval_resumes_and_gives_an_undisturbed_runs_records(tmp_path):
-    import signal
+    import os
 
-    # 30 episodes of 10 s (about 0.3 s each): the run is still going when two of them are written
-    slow = ["--set", "vehicles_count=6", "--set", "duration=10.0"]
-    args = ["eval", "--policy", "idm-mobil", "--episodes", "30", "--workers", "1", "--no-progress", *slow]
+    args = ["eval", "--policy", "idm-mobil", "--episodes", "6", "--workers", "1", "--no-progress", *TINY]
     out = tmp_path / "ev"
-    proc = subprocess.Popen(
+    # interrupted as by Ctrl-C once 2 of the 6 episodes are written (the CLI's fault injection:
+    # a signal sent from here raced with episodes that take milliseconds)
+    env = {**os.environ, "WMRMOE_FAULT_INTERRUPT_EVAL_AFTER": "2"}
+    first = subprocess.run(
         [sys.executable, "-m", "wmrmoe_ray.cli", *args, "--out", str(out)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        capture_output=True,
         text=True,
+        env=env,
     )
+    assert first.returncode == 130 and "--resume" in first.stderr, first.stderr[-2000:]
     partial = out / "episodes.partial.jsonl"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if partial.exists() and len(partial.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the evaluation ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=120)
     kept = len(partial.read_text().splitlines())
-    assert 2 <= kept < 30 and not (out / "episodes.parquet").exists(), kept
+    assert kept == 2 and not (out / "episodes.parquet").exists(), kept
     again, _ = run_cli(*args, "--out", str(out))
     assert again.returncode == 2 and "--resume" in again.stderr  # never silently restarts
     resumed, _ = run_cli(*args, "--out", str(out), "--resume")

@@ -617,22 +617,20 @@ def test_a_killed_env_runner_is_restarted_and_samples_again(ray_local):
             algo.train()
         group = algo.env_runner_group
         victim = group.healthy_env_runner_ids()[0]
-        before = algo.fragments_from.get(victim, 0)
-        orphans = {i for i, src in algo.stager._source.items() if src == victim}
+        orphans = {i for i, src in algo.stager._source.items() if src[0] == victim}
         ray.kill(_runner_actor(algo, victim), no_restart=False)  # Ray restarts the process
         t0 = time.time()
         back = None
         while time.time() - t0 < 60:
             result = algo.train()  # never hangs: the other runner samples meanwhile
-            if result["wmrmoe/runner_restarts"] >= 1:  # its unfinished episodes dropped, not committed
-                assert not orphans & set(algo.stager._staged)
-            if algo.fragments_from.get(victim, 0) > before:
+            if result["wmrmoe/runner_restarts"] >= 1:  # its new process returned a fragment
                 back = time.time() - t0
                 break
         # well inside RLlib's default 60 s restart delay; the idle figure (docs/TRAINING.md "Env
         # runner faults") is measured, not asserted: a loaded 2-core machine doubles it
         assert back is not None and back < 40.0, back
         print(f"killed env runner sampling again after {back:.1f} s")
+        assert not orphans & set(algo.stager._staged)  # its unfinished episodes dropped, not committed
         assert result["wmrmoe/runner_restarts"] >= 1
         assert group.num_healthy_remote_env_runners() == 2
     finally:

@@ -270,11 +270,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
         partial.write_text("")
         write_json(out / PARTIAL_IDENTITY, plan["identity"])
 
+    # fault injection for the tests: behave as Ctrl-C after this many groups are written
+    interrupt_after = int(os.environ.get("WMRMOE_FAULT_INTERRUPT_EVAL_AFTER", "0") or 0)
+    written = [0]
+
     def keep(key: str, recs: list[dict[str, Any]]) -> None:
         with partial.open("a") as f:
             f.write(json.dumps({"job": key, "records": recs}, default=_json_value) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        written[0] += 1
+        if interrupt_after and written[0] >= interrupt_after:
+            raise KeyboardInterrupt(f"WMRMOE_FAULT_INTERRUPT_EVAL_AFTER={interrupt_after}")
 
     ray = init_ray(args.address, num_cpus=max(args.workers, os.cpu_count() or 1))
     try:
@@ -387,7 +394,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wmrmoe {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"wmrmoe {args.command}: interrupted; nothing was written.", file=sys.stderr)
+        if args.command == "eval" and (Path(args.out) / PARTIAL_FILE).exists():
+            print(
+                f"wmrmoe eval: interrupted; the finished episodes are kept in {args.out}/{PARTIAL_FILE} "
+                "(continue with the same arguments and --resume).",
+                file=sys.stderr,
+            )
+        else:
+            print(f"wmrmoe {args.command}: interrupted; nothing was written.", file=sys.stderr)
         return 130
 
 

@@ -67,11 +67,14 @@ def _env_steps_setter(steps: int) -> Any:
     return set_steps
 
 
-def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any], float]:
-    """On an env runner: one fragment, its metrics and the seconds it took to sample."""
+def _sample_with_metrics(runner: Any) -> tuple[list[Any], dict[str, Any], float, int]:
+    """On an env runner: one fragment, its metrics, the seconds it took to sample and the runner's
+    process id (a new one means Ray restarted the runner)."""
+    import os
+
     t0 = time.perf_counter()
     episodes = runner.sample()
-    return episodes, runner.get_metrics(), time.perf_counter() - t0
+    return episodes, runner.get_metrics(), time.perf_counter() - t0, os.getpid()
 
 
 def fetch_first_ready(
@@ -256,6 +259,7 @@ class WMRMoE(Algorithm):
         self._sent: dict[Any, tuple[int, float]] = {}  # fragment request -> (runner id, sent at)
         self._restarts = 0  # env runners brought back into service
         self.fragments_from: dict[int, int] = {}  # runner id -> fragments received (pipelined)
+        self._runner_pid: dict[int, int] = {}  # runner id -> process id of its last fragment
         self.replay_restored = False  # set_state: the checkpoint held the replay's rows
         # where a long catch-up reports (``wmrmoe train`` prints to stderr unless --quiet)
         self.progress: Callable[[str], None] | None = None
@@ -368,7 +372,7 @@ class WMRMoE(Algorithm):
         group.foreach_env_runner_async(_env_steps_setter(self._env_steps), tag=STEPS_TAG)
 
     # -- overlapped sampling -------------------------------------------------------------
-    def _collect_ready(self) -> tuple[list[tuple[int | None, list[Any]]], float, float]:
+    def _collect_ready(self) -> tuple[list[tuple[Any, list[Any]]], float, float]:
         """The fragments that are ready (waiting for at least one); their runners sample on at once.
         Returns ``(runner id, episodes)`` pairs, the seconds waited and the seconds the runners took
         to sample them.
@@ -407,11 +411,20 @@ class WMRMoE(Algorithm):
         group.foreach_env_runner_async(_sample_with_metrics, tag=SAMPLE_TAG)
         self._note_requests(group)
         sample_s = time.perf_counter() - t0
-        by_runner: list[tuple[int | None, list[Any]]] = []
+        by_runner: list[tuple[Any, list[Any]]] = []
         runner_metrics = []
         runner_s = 0.0
-        for runner_id, (eps, metrics, seconds) in results:
-            by_runner.append((runner_id, eps))
+        for runner_id, (eps, metrics, seconds, pid) in results:
+            before = self._runner_pid.get(runner_id)
+            if before is not None and before != pid:  # Ray restarted this runner's process
+                self._restarts += 1
+                dropped = self.stager.drop_source((runner_id, before))
+                if self.progress is not None:
+                    self.progress(
+                        f"env runner {runner_id} was restarted; {dropped} unfinished episode(s) of it dropped"
+                    )
+            self._runner_pid[runner_id] = pid
+            by_runner.append(((runner_id, pid), eps))
             self.fragments_from[runner_id] = self.fragments_from.get(runner_id, 0) + 1
             runner_metrics.append(metrics)
             runner_s += seconds
@@ -442,18 +455,11 @@ class WMRMoE(Algorithm):
                 del self._sent[ref]
 
     def restore_env_runners(self, env_runner_group: Any) -> list[int]:
-        """RLlib's restore, then the restored runners' staged chunks are dropped: the episodes
-        they were sampling died with them and never end (none is committed half)."""
-        restored = super().restore_env_runners(env_runner_group)
-        if env_runner_group is self.env_runner_group:
-            for rid in restored:
-                dropped = self.stager.drop_source(rid)
-                self._restarts += 1
-                if self.progress is not None:
-                    self.progress(
-                        f"env runner {rid} restarted; {dropped} unfinished episode(s) of it dropped"
-                    )
-        return restored
+        """RLlib's restore. A restarted runner is recognised by its new process id on its next
+        fragment (:meth:`_collect_ready`), which counts the restart and drops the episodes its old
+        process had staged: they died with it and never end (none is committed half). That also
+        holds where RLlib never saw the runner fail (its last fragment was ready before it died)."""
+        return super().restore_env_runners(env_runner_group)
 
     def _learner_lambda(self) -> float:
         learner = getattr(self.learner_group, "_learner", None)
