@@ -6,9 +6,9 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
-from wmrmoe_ray.cli import main
+from wmrmoe_ray.cli.main import main
 
-TINY = ["--set", "vehicles_count=6", "--set", "duration=2.0"]
+TINY = ["--env-set", "vehicles_count=6", "--env-set", "duration=2.0"]
 
 
 def run_cli(*args):
@@ -21,12 +21,12 @@ def run_cli(*args):
     "args, message",
     [
         (["--density", "extreme"], "density='extreme' is unknown"),
-        (["--set", "vehicle_count=3"], "unknown config key 'vehicle_count'.*'vehicles_count'"),
+        (["--env-set", "vehicle_count=3"], "unknown config key 'vehicle_count'.*'vehicles_count'"),
         (["--episodes", "0"], "--episodes 0"),
         (["--policy", "idm-mobill"], "unknown policy 'idm-mobill'.*'idm-mobil'"),
         (["--policy", "./no/such/checkpoint"], "does not exist"),
         (["--workers", "0"], "--workers 0"),
-        (["--set", "reward.w_c=-1"], r"reward\.w_c=-1\.0 is out of range"),
+        (["--env-set", "reward.w_c=-1"], r"reward\.w_c=-1\.0 is out of range"),
         (["--policy-option", "v0=-3"], r"rule\.v0"),
         (["--address", "127.0.0.1:1"], "cannot reach a Ray cluster at 127.0.0.1:1"),
         (["--safety-layer", "rule"], "--safety-layer applies to trained checkpoints"),
@@ -166,7 +166,8 @@ def test_env_is_registered_inside_ray_workers(ray_local):
 
 
 def test_the_safety_layer_option_reaches_a_checkpoint_and_labels_its_rows(tmp_path):
-    from wmrmoe_ray.cli import build_parser, prepare_eval
+    from wmrmoe_ray.cli.eval import prepare_eval
+    from wmrmoe_ray.cli.main import build_parser
 
     from .conftest import write_debug_checkpoint
 

@@ -225,9 +225,9 @@ def test_smoke_sweep_by_job_submit_runs_env_runners_on_both_nodes(cluster, tmp_p
         "--out",
         str(out),  # no --address: inside a Ray job the command uses the job's cluster
         "--no-progress",
-        "--set",
+        "--spec-set",
         "runners.num_env_runners=2",
-        "--set",
+        "--spec-set",
         "runners.rollout_resource=rollout",
         "--storage",  # both loopback nodes see this machine's disk: a shared filesystem
         str(tmp_path / "storage"),
@@ -267,11 +267,11 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
         "--no-progress",
         "--workers",
         "1",
-        "--set",
+        "--spec-set",
         "max_concurrent_trials=1",
-        "--set",
+        "--spec-set",
         "budget.stop_env_steps=200",
-        "--set",
+        "--spec-set",
         "budget.checkpoint_every=2",
     ]
     proc = subprocess.Popen(

@@ -146,7 +146,7 @@ def test_rule_expert_settings_of_a_checkpoint_can_be_overridden_strictly(checkpo
 
 
 def test_eval_cli_names_a_bad_planner_option(checkpoint, tmp_path, capsys):
-    from wmrmoe_ray.cli import main
+    from wmrmoe_ray.cli.main import main
 
     out = tmp_path / "out"
     argv = ["eval", "--policy", checkpoint, "--episodes", "1", "--out", str(out)]

@@ -166,7 +166,7 @@ def test_planner_bench_prints_the_documented_record(capsys):
     for key in ("median_ms", "p95_ms", "gflop_per_decision", "achieved_gflops", "matmul_peak_gflops"):
         assert rec[key] > 0, key
     assert rec["batch"] == 1 and rec["threads"] == 1
-    assert bench.main(["--preset", "debug", "--set", "planner.candidatez=3"]) == 2
+    assert bench.main(["--preset", "debug", "--method-set", "planner.candidatez=3"]) == 2
 
 
 def test_training_bench_refuses_bad_arguments_before_starting_ray(capsys):

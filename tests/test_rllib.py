@@ -157,9 +157,9 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
         "--out",
         str(out),
         "--quiet",
-        "--set",
+        "--method-set",
         "lagrange.init=0.5",
-        "--set",
+        "--method-set",
         "lagrange.lr=1.0",
     ]
     first = subprocess.run(
@@ -222,7 +222,15 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
     assert "Traceback" not in tampered.stderr
     # bad resume input is refused before Ray starts
     bad = subprocess.run(
-        [sys.executable, *common[:-4], "--stop-env-steps", "120", "--resume", "--set", "planner.horizon=4"],
+        [
+            sys.executable,
+            *common[:-4],
+            "--stop-env-steps",
+            "120",
+            "--resume",
+            "--method-set",
+            "planner.horizon=4",
+        ],
         capture_output=True,
         text=True,
     )
@@ -230,7 +238,7 @@ def test_train_resume_continues_counters_lambda_and_curve(tmp_path):
 
 
 def test_corrupt_checkpoint_is_refused(tmp_path):
-    from wmrmoe_ray.cli import main
+    from wmrmoe_ray.cli.main import main
 
     run = tmp_path / "run"
     (run / "checkpoint").mkdir(parents=True)
@@ -332,7 +340,7 @@ def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local)
 
 
 def test_train_command_pipelines_by_default():
-    from wmrmoe_ray.cli import build_parser
+    from wmrmoe_ray.cli.main import build_parser
     from wmrmoe_ray.core.config import MethodConfig
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.training import build_config
@@ -346,7 +354,7 @@ def test_train_command_pipelines_by_default():
 
 
 def test_train_command_runs_the_learner_on_one_torch_thread_by_default(tmp_path, capsys):
-    from wmrmoe_ray.cli import build_parser, main
+    from wmrmoe_ray.cli.main import build_parser, main
     from wmrmoe_ray.core.config import MethodConfig
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.training import build_config

@@ -68,7 +68,7 @@ def test_bad_sweep_input_names_the_problem(overrides, message):
 def test_cli_refuses_bad_files_before_ray_starts(tmp_path, capsys):
     import ray
 
-    from wmrmoe_ray.cli import main
+    from wmrmoe_ray.cli.main import main
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\ndescription: d\nsuccess: s\ngrid: {planner.horizon: [-3]}\n")
@@ -108,7 +108,7 @@ def test_resume_with_a_changed_spec_is_refused_naming_the_difference(tmp_path, c
 
     import ray
 
-    from wmrmoe_ray.cli import main
+    from wmrmoe_ray.cli.main import main
     from wmrmoe_ray.tune.spec import spec_dict
 
     path = pathlib.Path(CONFIGS[0]).parent / "seeds.yaml"
@@ -117,7 +117,7 @@ def test_resume_with_a_changed_spec_is_refused_naming_the_difference(tmp_path, c
     (out / "tune" / spec.name).mkdir(parents=True)
     (out / "spec.json").write_text(json.dumps(spec_dict(spec), default=str))
     args = ["tune", str(path), "--smoke", "--out", str(out), "--resume"]
-    assert main([*args, "--set", "budget.eval_episodes=1", "--address", "127.0.0.1:1"]) == 2
+    assert main([*args, "--spec-set", "budget.eval_episodes=1", "--address", "127.0.0.1:1"]) == 2
     err = capsys.readouterr().err
     assert "spec differs" in err and "budget.eval_episodes: 2 -> 1" in err
     assert not ray.is_initialized()
@@ -172,7 +172,7 @@ def test_a_failed_trial_is_reported_and_the_others_kept():
 def test_a_multi_node_sweep_needs_storage_every_node_reaches():
     from types import SimpleNamespace
 
-    from wmrmoe_ray.cli import UsageError
+    from wmrmoe_ray.cli.common import UsageError
     from wmrmoe_ray.tune.command import _check_storage
     from wmrmoe_ray.tune.sweep import is_uri
 

@@ -47,7 +47,7 @@ def _args(out, *extra):
         "5",
     ]
     for s in TINY_WM:
-        argv += ["--set", s]
+        argv += ["--method-set", s]
     for s in TINY_COLLECT:
         argv += ["--collect-set", s]
     return [*argv, "--no-progress", *extra]
@@ -103,7 +103,7 @@ def test_end_to_end_tiny(tmp_path):
         ["--steps", "0"],
         ["--gamma-c", "1.5"],
         ["--seed", "5000"],
-        ["--set", "detr=4"],
+        ["--method-set", "detr=4"],
         ["--collect-set", "env.vehicle_count=3"],
         ["--data", "/nonexistent"],
         ["--model", "/nonexistent.pt"],
@@ -316,7 +316,7 @@ def test_checkpoint_mode_rejects_a_missing_or_corrupt_checkpoint(run_dir, tmp_pa
     [
         ["--steps", "10"],
         ["--train-updates", "5"],
-        ["--set", "deter=8"],
+        ["--method-set", "deter=8"],
         ["--data", "/tmp"],
         ["--min-collisions", "-1"],
         ["--max-episodes", "1", "--episodes", "2"],

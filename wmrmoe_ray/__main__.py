@@ -1,5 +1,5 @@
 import sys
 
-from wmrmoe_ray.cli import main
+from wmrmoe_ray.cli.main import main
 
 sys.exit(main())

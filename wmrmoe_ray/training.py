@@ -3,7 +3,8 @@
 Writes under ``--out``:
 - ``config.json``: the resolved method config, env config and runner settings;
 - ``results.parquet``: one row per training iteration (env steps, steps/s, SR, AER, AEC, lambda,
-  router weights, losses), appended across ``--resume``;
+  router weights, losses, timings), appended across ``--resume``; its schema, with each column's
+  unit and meaning, is :mod:`wmrmoe_ray.rllib.results`;
 - ``checkpoint/``: the latest checkpoint (RLlib state + ``wmrmoe_policy.pt``), replaced atomically.
 - ``snapshots/<env steps>/wmrmoe_policy.pt``: the policy at the planner's start and every ``--snapshot-every``
   env steps (what ``wmrmoe eval --policy`` takes), for curves of evaluated checkpoints.
@@ -12,6 +13,7 @@ Writes under ``--out``:
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
@@ -21,7 +23,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.cli import UsageError, deep_merge, load_config_file, parse_assignments, versions
+from wmrmoe_ray.cli.common import (
+    UsageError,
+    load_config_file,
+    parse_assignments,
+    refuse_renamed,
+    versions,
+)
+from wmrmoe_ray.core.strict_config import deep_merge
 
 RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "env_steps": ("wmrmoe/env_steps",),
@@ -50,8 +59,13 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "skipped_updates": ("learners", "default_policy", "learner/skipped_updates"),
     "runner_restarts": ("wmrmoe/runner_restarts",),
     "staged_episodes": ("wmrmoe/staged_episodes",),
+    "replay_steps": ("wmrmoe/replay_steps",),
+    "replay_bytes_per_step": ("wmrmoe/replay_bytes_per_step",),
     "sample_s": ("wmrmoe/sample_s",),
     "learn_s": ("wmrmoe/learn_s",),
+    "ingest_s": ("wmrmoe/ingest_s",),
+    "sync_s": ("wmrmoe/sync_s",),
+    "updates_this_iter": ("wmrmoe/updates_this_iter",),
     "iter_s": ("wmrmoe/iter_s",),
     "sampling_utilisation": ("wmrmoe/sampling_utilisation",),
     "learning_utilisation": ("wmrmoe/learning_utilisation",),
@@ -103,12 +117,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--method-config", default=None, help="YAML file of method overrides")
     p.add_argument(
-        "--set",
+        "--method-set",
         dest="method_set",
         action="append",
         metavar="KEY=VALUE",
-        help="method override, e.g. --set planner.horizon=15 (repeatable)",
+        help="method override, e.g. --method-set planner.horizon=15 (repeatable)",
     )
+    refuse_renamed(p, "--set", "--method-set", "method overrides KEY=VALUE")
     p.add_argument(
         "--env-set",
         action="append",
@@ -178,7 +193,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"--gpus-per-env-runner {args.gpus_per_env_runner}: give a fraction in [0, 1].")
     overrides = deep_merge(
         load_config_file(args.method_config, "--method-config", "method overrides"),
-        parse_assignments(args.method_set, "--set", "planner.horizon=15"),
+        parse_assignments(args.method_set, "--method-set", "planner.horizon=15"),
     )
     if args.seed is not None:
         try:
@@ -202,7 +217,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
-                "resume with the same --preset/--set/--env-set, or start a new --out."
+                "resume with the same --preset/--method-set/--env-set, or start a new --out."
             )
     elif ((out / "results.parquet").exists() or ckpt.exists()) and not args.overwrite:
         raise UsageError(
@@ -356,9 +371,9 @@ def _interrupt_on_signals() -> Any:
 def _save(algo: Any, ckpt: Path, out: Path, rows: list[dict[str, float]]) -> None:
     """The results rows first, then the checkpoint: a crash between the two leaves rows past the
     checkpoint, which ``--resume`` drops (:func:`rows_up_to`), never a gap."""
-    from wmrmoe_ray.eval.outputs import write_parquet
+    from wmrmoe_ray.rllib.results import write_results
 
-    write_parquet(out / "results.parquet", rows)
+    write_results(out / "results.parquet", rows)  # a fixed schema with units (rllib/results.py)
     save_checkpoint(algo, ckpt)
 
 
@@ -483,6 +498,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             now = time.perf_counter()
             row = result_row(result, wall_offset + now - t_start)
             row["steps_per_s"] = (algo._env_steps - last_steps) / max(now - last_t, 1e-9)
+            row["time"] = datetime.datetime.now(datetime.UTC)
             last_steps, last_t = algo._env_steps, now
             rows.append(row)
             if not args.quiet:

@@ -41,13 +41,13 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from wmrmoe_ray.cli import UsageError, deep_merge, parse_assignments
+from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
 from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
 from wmrmoe_ray.core.imagination import packed
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
 from wmrmoe_ray.core.planner import PlannerConfig, PlanResult, plan
 from wmrmoe_ray.core.protocols import expand_state
-from wmrmoe_ray.core.strict_config import ConfigError
+from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
 
 
 def scene(batch: int) -> torch.Tensor:
@@ -227,7 +227,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also time the reference kernel's decisions, alternating, and print the speedup",
     )
-    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="config override")
+    p.add_argument(
+        "--method-set",
+        dest="overrides",
+        action="append",
+        metavar="KEY=VALUE",
+        help="method override, e.g. --method-set planner.candidates=128 (repeatable)",
+    )
+    refuse_renamed(p, "--set", "--method-set", "method overrides KEY=VALUE")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -240,7 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.batch < 1 or args.threads < 1:
             raise ConfigError("--batch and --threads must be >= 1.")
-        overrides = parse_assignments(args.overrides, "--set", "planner.candidates=128")
+        overrides = parse_assignments(args.overrides, "--method-set", "planner.candidates=128")
         if args.kernel is not None:
             overrides = deep_merge(overrides, {"planner": {"kernel": args.kernel}})
         cfg = MethodConfig.from_preset(args.preset, overrides)

@@ -111,8 +111,7 @@ class Agent:
         noise: float = 0.0,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """``obs (B, D)``, ``is_first (B,)`` -> ``(action (B, A), next state, trace columns)``."""
-        wm, parts = self.parts.world_model, self.parts
-        B = obs.shape[0]
+        wm, parts, B = self.parts.world_model, self.parts, obs.shape[0]
         obs = obs.to(self.device, torch.float32)
         first = is_first.to(self.device).bool().reshape(B)
         latent = {"deter": state["deter"], "stoch": state["stoch"]}
@@ -124,42 +123,8 @@ class Agent:
         trace = {k: torch.zeros(B, *shape, device=self.device) for k, shape in TRACE_COLUMNS.items()}
         shield_left = torch.zeros_like(state["shield_left"])  # only the safety layer's shield dwells
         if mode == "plan":
-            prev_action = state["prev_action"] * (~first)[:, None].float()  # env: zeros at reset
-            result = plan(
-                wm,
-                post,
-                obs,
-                self.cfg.planner,
-                generator=generator,
-                actor=parts.expert.actor if self.cfg.planner.use_rl_expert else None,
-                rule=parts.rule if self.cfg.planner.use_rule_expert else None,
-                router=None if self.cfg.planner.uniform_router else parts.router,
-                memory=memory,
-                lagrange_lambda=float(lagrange_lambda),
-                critic=parts.expert.values if self.cfg.planner.terminal_value else None,
-                prev_action=prev_action,
-            )
-            action, memory, tr = result.action, result.memory, result.trace
-            shielded = torch.zeros(B, device=self.device)
-            if self.safety is not None:  # the opt-in layer, after the method has chosen
-                out = self.safety(
-                    action, tr.plan_cost, prev_action, obs, state["shield_left"] * (~first).float()
-                )
-                action, shielded = out.action, out.shielded.float()
-                shield_left = out.left.to(shield_left.dtype)
-            n = tr.candidate_expert.shape[1]
-            trace.update(
-                planned=torch.ones(B, device=self.device),
-                g_summary=tr.g_summary,
-                u_prev=tr.u_prev,
-                elite_share=tr.elite_share,
-                uncertainty=tr.uncertainty_per_dim,
-                advantage=tr.advantage,
-                router_weights=tr.router_weights,
-                feasible_frac=tr.feasible_count.float() / n,
-                fallback=tr.fallback.float(),
-                shielded=shielded,
-                plan_cost=tr.plan_cost,
+            action, memory, shield_left = self._plan_action(
+                state, post, obs, first, memory, trace, lagrange_lambda, generator
             )
         elif mode == "rule":
             action = parts.rule(obs)
@@ -171,8 +136,7 @@ class Agent:
         else:
             raise ValueError(f"unknown agent mode {mode!r}; use plan, rule or random")
         if noise > 0.0:
-            eps = torch.randn(action.shape, generator=generator, device=self.device)
-            action = action + noise * eps
+            action = action + noise * torch.randn(action.shape, generator=generator, device=self.device)
         if mode == "explore":  # bursts replace the noisy rule action while they last
             in_burst = extra["burst_left"] > 0
             action = torch.where(in_burst[:, None], extra["burst_action"], action)
@@ -194,6 +158,59 @@ class Agent:
         mem["valid"] = mem["valid"].float()
         next_state.update({f"mem_{k}": v for k, v in mem.items()})
         return action, next_state, trace
+
+    def _plan_action(
+        self,
+        state: dict[str, torch.Tensor],
+        post: dict[str, torch.Tensor],
+        obs: torch.Tensor,
+        first: torch.Tensor,
+        memory: PlannerMemory,
+        trace: dict[str, torch.Tensor],
+        lagrange_lambda: float,
+        generator: torch.Generator,
+    ) -> tuple[torch.Tensor, PlannerMemory, torch.Tensor]:
+        """The method's action (GMM-CCEM), then the opt-in safety layer's; fills ``trace`` in place.
+        Returns ``(action, the planner's memory, the shield's steps left)``."""
+        parts, B = self.parts, obs.shape[0]
+        wm = parts.world_model
+        shield_left = torch.zeros_like(state["shield_left"])
+        prev_action = state["prev_action"] * (~first)[:, None].float()  # env: zeros at reset
+        result = plan(
+            wm,
+            post,
+            obs,
+            self.cfg.planner,
+            generator=generator,
+            actor=parts.expert.actor if self.cfg.planner.use_rl_expert else None,
+            rule=parts.rule if self.cfg.planner.use_rule_expert else None,
+            router=None if self.cfg.planner.uniform_router else parts.router,
+            memory=memory,
+            lagrange_lambda=float(lagrange_lambda),
+            critic=parts.expert.values if self.cfg.planner.terminal_value else None,
+            prev_action=prev_action,
+        )
+        action, memory, tr = result.action, result.memory, result.trace
+        shielded = torch.zeros(B, device=self.device)
+        if self.safety is not None:  # the opt-in layer, after the method has chosen
+            out = self.safety(action, tr.plan_cost, prev_action, obs, state["shield_left"] * (~first).float())
+            action, shielded = out.action, out.shielded.float()
+            shield_left = out.left.to(shield_left.dtype)
+        n = tr.candidate_expert.shape[1]
+        trace.update(
+            planned=torch.ones(B, device=self.device),
+            g_summary=tr.g_summary,
+            u_prev=tr.u_prev,
+            elite_share=tr.elite_share,
+            uncertainty=tr.uncertainty_per_dim,
+            advantage=tr.advantage,
+            router_weights=tr.router_weights,
+            feasible_frac=tr.feasible_count.float() / n,
+            fallback=tr.fallback.float(),
+            shielded=shielded,
+            plan_cost=tr.plan_cost,
+        )
+        return action, memory, shield_left
 
     def _explore(
         self, state: dict[str, torch.Tensor], obs: torch.Tensor, first: torch.Tensor, gen: torch.Generator

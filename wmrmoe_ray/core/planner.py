@@ -487,40 +487,74 @@ def _packed_steps(
     return taken, ret, cost, alive[:, -1] * cont[:, -1], (deter, index)
 
 
-@torch.no_grad()
-def plan(
-    dynamics: LatentDynamics,
-    state: State,
-    obs: torch.Tensor,
-    cfg: PlannerConfig,
-    *,
-    generator: torch.Generator,
-    actor: LatentActor | None = None,
-    rule: RuleExpert | None = None,
-    router: Router | None = None,
-    memory: PlannerMemory | None = None,
-    lagrange_lambda: float = 0.0,
-    critic: Critic | None = None,
-    prev_action: torch.Tensor | None = None,
-) -> PlanResult:
-    """One GMM-CCEM decision for B envs (module docstring).
+class _Roll(NamedTuple):
+    """Everything a rollout of candidates shares within one decision (:func:`_rollout`'s fixed
+    arguments), so that each stage rolls out with one call."""
 
-    Args:
-        dynamics: the world model (:class:`LatentDynamics`).
-        state: current latent state, every tensor ``(B, ...)`` (the posterior after ``o_t``).
-        obs: ``(B, D)`` the real normalised observation ``o_t`` (the rule expert's first step).
-        cfg: planner settings (ablation switches included).
-        generator: all randomness is drawn from it (and passed to ``img_step`` if it takes one).
-        actor: the long-term expert's policy; required when ``cfg.use_rl_expert``.
-        rule: the IDM-MOBIL expert; required when ``cfg.use_rule_expert``.
-        router: the gating network; required unless ``cfg.uniform_router``.
-        memory: the previous decision's :class:`PlannerMemory` (None or invalid entries: prior).
-        lagrange_lambda: lambda >= 0 (terminal value and advantage; module docstring).
-        critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
-        prev_action: ``(B, A)`` the action executed before ``o_t`` (the comfort term's ``a_{-1}``;
-            zeros when None).
-    """
-    # -- checks ---------------------------------------------------------------------------------
+    dynamics: LatentDynamics
+    state: State
+    cfg: PlannerConfig
+    generator: torch.Generator
+    obs: torch.Tensor
+    critic: Critic | None
+    lagrange_lambda: float
+    prev_action: torch.Tensor | None
+    kernel: PackedRSSM | None
+
+    def __call__(
+        self,
+        x: torch.Tensor,
+        expert: torch.Tensor | None = None,
+        actor: LatentActor | None = None,
+        rule: RuleProposals | None = None,
+        rule_noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return _rollout(
+            self.dynamics,
+            self.state,
+            x,
+            expert,
+            cfg=self.cfg,
+            generator=self.generator,
+            obs=self.obs,
+            actor=actor,
+            rule=rule,
+            rule_noise=rule_noise,
+            critic=self.critic,
+            lagrange_lambda=self.lagrange_lambda,
+            prev_action=self.prev_action,
+            kernel=self.kernel,
+        )
+
+
+class _Pool(NamedTuple):
+    """Candidates of one iteration (plus the carried elites): flat plans (B, P, H*A), R, C, expert
+    labels (B, P)."""
+
+    x: torch.Tensor
+    r: torch.Tensor
+    c: torch.Tensor
+    labels: torch.Tensor
+
+
+class _Elites(NamedTuple):
+    x: torch.Tensor  # (B, E, H*A)
+    labels: torch.Tensor  # (B, E)
+    carry: _Pool | None  # the elites with their R and C, carried into the next pool
+    n_feasible: torch.Tensor  # (B,) feasible among the iteration's N fresh candidates
+    fallback: torch.Tensor  # (B,) fewer than E feasible: ranked by cost
+
+
+def _check_parts(
+    cfg: PlannerConfig,
+    actor: LatentActor | None,
+    rule: RuleExpert | None,
+    router: Router | None,
+    critic: Critic | None,
+    lagrange_lambda: float,
+) -> None:
+    """Every part a switched-on component needs is there (an absent part is an error, never a
+    silent ablation)."""
     if cfg.use_rl_expert and actor is None:
         raise ValueError("planner: use_rl_expert is on but no actor was passed (actor=...), or set it off")
     if cfg.use_rule_expert and rule is None:
@@ -533,20 +567,19 @@ def plan(
         raise ValueError("planner: terminal_value is on but no critic was passed (critic=...)")
     if not lagrange_lambda >= 0.0:
         raise ValueError(f"planner: lagrange_lambda must be >= 0, got {lagrange_lambda}")
-    feat0 = dynamics.features(state)
-    B = feat0.shape[0]
-    assert obs.shape[0] == B, f"obs batch {obs.shape[0]} != state batch {B}"
-    H, A, N, E, M = cfg.horizon, cfg.action_dim, cfg.candidates, cfg.elites, cfg.n_components
-    D = H * A
-    dev, dt = feat0.device, feat0.dtype
-    var_floor, var_ceil = cfg.min_std**2, cfg.init_std**2
-    enabled = cfg.enabled(dev)
-    rule_prop = RuleProposals(rule, cfg.rule_imagined) if (cfg.use_rule_expert and rule is not None) else None
-    rows = torch.arange(B, device=dev)
-    kernel = None if cfg.kernel == "reference" else packed(dynamics, compiled=cfg.kernel == "compiled")
 
-    # -- Stage I: router weights -> candidate split -----------------------------------------------
-    g_summary = summarize_memory(memory, B, A, dev, dt)
+
+def _route(
+    cfg: PlannerConfig,
+    router: Router | None,
+    feat0: torch.Tensor,
+    memory: PlannerMemory | None,
+    enabled: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stage I: the router's weights from the latent, the memory's summary and ``U_{t-1}``;
+    returns ``(weights, budget, g_summary, u_prev)``."""
+    B, dev, dt = feat0.shape[0], feat0.device, feat0.dtype
+    g_summary = summarize_memory(memory, B, cfg.action_dim, dev, dt)
     u_prev = torch.zeros(B, device=dev, dtype=dt)
     if memory is not None:
         u_prev = torch.where(memory.valid.to(dev), memory.uncertainty_per_dim.to(dev, dt), u_prev)
@@ -556,10 +589,87 @@ def plan(
     else:
         weights = router(feat0, g_summary, u_prev, enabled)
         min_share = router.cfg.min_share
-    budget = split_budget(weights, N, min_share, enabled)
-    expert0, pos0 = slot_experts(budget)
+    return weights, split_budget(weights, cfg.candidates, min_share, enabled), g_summary, u_prev
 
-    # -- Stage II (first iteration): proposals from the experts' mixture, rolled out -------------
+
+def _select_elites(fresh: _Pool, carry: _Pool | None, cfg: PlannerConfig) -> tuple[_Pool, _Elites]:
+    """Stage III: the constraint check and the elites of the pool (fresh candidates and the carried
+    elites): the E best returns among feasible plans, or the E lowest costs where fewer than E are
+    feasible. Returns the pool and its elites."""
+    N, E = cfg.candidates, cfg.elites
+    pool = (
+        fresh if carry is None else _Pool(*(torch.cat([a, b], 1) for a, b in zip(fresh, carry, strict=True)))
+    )
+    feasible = pool.c <= cfg.cost_budget
+    n_feasible = feasible[:, :N].sum(-1)  # among this iteration's N fresh candidates (traced)
+    enough = feasible.sum(-1) >= E
+    score = torch.where(
+        enough[:, None], torch.where(feasible, pool.r, torch.full_like(pool.r, -torch.inf)), -pool.c
+    )
+    top = score.topk(E, dim=-1).indices  # (B, E)
+    elite_x, elite_l = _take(pool.x, top), _take(pool.labels, top)
+    new_carry = _Pool(elite_x, _take(pool.r, top), _take(pool.c, top), elite_l) if cfg.elite_carry else None
+    return pool, _Elites(elite_x, elite_l, new_carry, n_feasible, ~enough)
+
+
+def _refit(
+    elites: _Elites,
+    gmm: GMM | None,
+    mem_gmm: GMM,
+    memory: PlannerMemory | None,
+    enabled: torch.Tensor,
+    cfg: PlannerConfig,
+    generator: torch.Generator,
+) -> tuple[GMM, torch.Tensor, torch.Tensor]:
+    """Stage IV: EM refit of the M-component GMM on the elites (first iteration: k-means++ or the
+    shifted previous GMM; later: the last fit). Returns ``(gmm, comp_label (B, M, K), onehot)``:
+    each component's expert shares by lineage."""
+    M, E = cfg.n_components, cfg.elites
+    var_floor, var_ceil = cfg.min_std**2, cfg.init_std**2
+    dev, dt = elites.x.device, elites.x.dtype
+    if gmm is None:
+        init = init_kmeanspp(elites.x, M, generator=generator, var_floor=var_floor, var_ceil=var_ceil)
+        if cfg.use_memory_expert and memory is not None and mem_gmm.n_components == M:
+            init = mem_gmm.select(memory.valid.to(dev), init)
+    else:
+        init = gmm
+    gmm, resp = fit_em(
+        elites.x, init, iters=cfg.em_iters, var_floor=var_floor, var_ceil=var_ceil, min_mass=0.5 / E
+    )
+    onehot = F.one_hot(elites.labels, N_EXPERTS).to(dt)  # (B, E, K)
+    # smoothing only over enabled experts: an ablated expert never gets a lineage label
+    prior = enabled.to(dt) / enabled.sum()
+    comp_label = (torch.einsum("bem,bek->bmk", resp, onehot) + 1e-6 * prior) / (resp.sum(1)[..., None] + 1e-6)
+    return gmm, comp_label, onehot
+
+
+def _resample(
+    gmm: GMM, comp_label: torch.Tensor, cfg: PlannerConfig, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stage II of a later iteration: N plans from the refit GMM (B, N, H, A), their expert labels
+    drawn by lineage (B, N)."""
+    B, dev = comp_label.shape[0], comp_label.device
+    N, H, A = cfg.candidates, cfg.horizon, cfg.action_dim
+    pos = torch.arange(N, device=dev).expand(B, N)
+    x, comp = gmm_slot_actions(gmm, pos, generator, action_dim=A, correlation=cfg.noise_correlation)
+    probs = torch.gather(comp_label, 1, comp[..., None].expand(B, N, N_EXPERTS))
+    labels = torch.multinomial(probs.reshape(B * N, N_EXPERTS).to(generator.device), 1, generator=generator)
+    return x.reshape(B, N, H, A), labels.reshape(B, N).to(dev)
+
+
+def _first_proposals(
+    cfg: PlannerConfig,
+    memory: PlannerMemory | None,
+    expert0: torch.Tensor,
+    pos0: torch.Tensor,
+    feat0: torch.Tensor,
+    generator: torch.Generator,
+) -> tuple[GMM, torch.Tensor, torch.Tensor]:
+    """Stage II of the first iteration: the memory expert's GMM (the previous decision's, shifted
+    and perturbed; the prior where there is none), open-loop plans (B*N, H*A) drawn from it for the
+    memory slots, and the rule slots' noise (B*N, H, A). Returns ``(mem_gmm, x_mem, rule_noise)``."""
+    B, dev, dt = feat0.shape[0], feat0.device, feat0.dtype
+    H, A, N, M = cfg.horizon, cfg.action_dim, cfg.candidates, cfg.n_components
     mem_gmm = memory_gmm(
         memory if cfg.use_memory_expert else None,
         batch=B,
@@ -576,149 +686,133 @@ def plan(
     rho = cfg.noise_correlation
     x_mem, _ = gmm_slot_actions(mem_gmm, pos_mem, generator, action_dim=A, correlation=rho)
     rule_noise = correlate_in_time(standard_normal((B * N, H, A), generator, feat0), rho)
-    acts, ret, cost = _rollout(
-        dynamics,
-        state,
-        x_mem.reshape(B, N, H, A),
-        expert0,
-        cfg=cfg,
-        generator=generator,
-        obs=obs,
-        actor=actor,
-        rule=rule_prop,
-        rule_noise=rule_noise,
-        critic=critic,
-        lagrange_lambda=lagrange_lambda,
-        prev_action=prev_action,
-        kernel=kernel,
-    )
-    labels = expert0
-    first_acts, first_ret, first_cost = acts[:, :, 0], ret, cost
-    carry: tuple[torch.Tensor, ...] | None = None
-    gmm: GMM | None = None
-    fallback_iters = torch.zeros(B, dtype=torch.long, device=dev)
-    comp_label = torch.empty(0)  # (B, M, K) expert shares per GMM component (lineage)
+    return mem_gmm, x_mem, rule_noise
 
-    for it in range(cfg.iterations):
-        if it > 0:
-            # -- Stage II (later iterations): sample the refit GMM, labels by lineage -----------
-            assert gmm is not None
-            pos = torch.arange(N, device=dev).expand(B, N)
-            x, comp = gmm_slot_actions(gmm, pos, generator, action_dim=A, correlation=rho)
-            probs = torch.gather(comp_label, 1, comp[..., None].expand(B, N, N_EXPERTS))
-            labels = torch.multinomial(
-                probs.reshape(B * N, N_EXPERTS).to(generator.device), 1, generator=generator
-            ).reshape(B, N)
-            labels = labels.to(dev)
-            acts, ret, cost = _rollout(
-                dynamics,
-                state,
-                x.reshape(B, N, H, A),
-                None,
-                cfg=cfg,
-                generator=generator,
-                obs=obs,
-                actor=None,
-                rule=None,
-                rule_noise=None,
-                critic=critic,
-                lagrange_lambda=lagrange_lambda,
-                prev_action=prev_action,
-                kernel=kernel,
-            )
 
-        # -- Stage III: constraint check and elite selection -------------------------------------
-        pool_x, pool_r, pool_c, pool_l = acts.reshape(B, N, D), ret, cost, labels
-        if carry is not None:
-            pool_x = torch.cat([pool_x, carry[0]], 1)
-            pool_r = torch.cat([pool_r, carry[1]], 1)
-            pool_c = torch.cat([pool_c, carry[2]], 1)
-            pool_l = torch.cat([pool_l, carry[3]], 1)
-        feasible = pool_c <= cfg.cost_budget
-        n_feasible = feasible[:, :N].sum(-1)  # among this iteration's N fresh candidates (traced)
-        enough = feasible.sum(-1) >= E
-        score = torch.where(
-            enough[:, None], torch.where(feasible, pool_r, torch.full_like(pool_r, -torch.inf)), -pool_c
-        )
-        top = score.topk(E, dim=-1).indices  # (B, E)
-        fallback = ~enough
-        fallback_iters = fallback_iters + fallback.long()
-        elite_x, elite_l = _take(pool_x, top), _take(pool_l, top)
-        if cfg.elite_carry:
-            carry = (elite_x, _take(pool_r, top), _take(pool_c, top), elite_l)
-
-        # -- Stage IV: EM refit of the M-component GMM on the elites ---------------------------
-        if gmm is None:
-            init = init_kmeanspp(elite_x, M, generator=generator, var_floor=var_floor, var_ceil=var_ceil)
-            if cfg.use_memory_expert and memory is not None and mem_gmm.n_components == M:
-                init = mem_gmm.select(memory.valid.to(dev), init)
-        else:
-            init = gmm
-        gmm, resp = fit_em(
-            elite_x, init, iters=cfg.em_iters, var_floor=var_floor, var_ceil=var_ceil, min_mass=0.5 / E
-        )
-        onehot = F.one_hot(elite_l, N_EXPERTS).to(dt)  # (B, E, K)
-        # smoothing only over enabled experts: an ablated expert never gets a lineage label
-        prior = enabled.to(dt) / enabled.sum()
-        comp_label = (torch.einsum("bem,bek->bmk", resp, onehot) + 1e-6 * prior) / (
-            resp.sum(1)[..., None] + 1e-6
-        )
-
-    # -- receding horizon: evaluate the final GMM's means, pick the plan, U_t -----------------------
-    assert gmm is not None
+def _final_means(gmm: GMM, mem_gmm: GMM, memory: PlannerMemory | None, cfg: PlannerConfig) -> GMM:
+    """The final GMM, its means pulled toward the shifted previous ones by ``mean_momentum``
+    (components keep their identity across decisions: the EM is warm-started from ``mem_gmm``)."""
+    M = cfg.n_components
     if cfg.mean_momentum > 0.0 and cfg.use_memory_expert and memory is not None and mem_gmm.n_components == M:
-        # components keep their identity across decisions (the EM is warm-started from mem_gmm)
         mom = cfg.mean_momentum
         pulled = (1.0 - mom) * gmm.means + mom * mem_gmm.means
-        valid = memory.valid.to(dev)[:, None, None]
+        valid = memory.valid.to(gmm.means.device)[:, None, None]
         gmm = GMM(gmm.weights, torch.where(valid, pulled, gmm.means), gmm.variances)
-    mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
-    _, mean_r, mean_c = _rollout(
-        dynamics,
-        state,
-        mean_x.reshape(B, M, H, A),
-        None,
-        cfg=cfg,
-        generator=generator,
-        obs=obs,
-        actor=None,
-        rule=None,
-        rule_noise=None,
-        critic=critic,
-        lagrange_lambda=lagrange_lambda,
-        prev_action=prev_action,
-        kernel=kernel,
-    )
-    cand_x = torch.cat([pool_x, mean_x], 1)
-    cand_r, cand_c = torch.cat([pool_r, mean_r], 1), torch.cat([pool_c, mean_c], 1)
-    n_pool = pool_x.shape[1]
-    best = _best_index(cand_r, cand_c, cfg.cost_budget)
+    return gmm
+
+
+def _choose(pool: _Pool, means: _Pool, gmm: GMM, cfg: PlannerConfig) -> torch.Tensor:
+    """Receding horizon: the index (B,) into ``pool`` + ``means`` of the executed plan: the best
+    feasible (lowest-cost fallback), CEM's final mean (``plain_cem``) or the heaviest component's
+    mean (``execute = top_component``)."""
+    n_pool = pool.x.shape[1]
+    best = _best_index(torch.cat([pool.r, means.r], 1), torch.cat([pool.c, means.c], 1), cfg.cost_budget)
     if cfg.plain_cem:
-        chosen = torch.full_like(best, n_pool)  # CEM executes its final mean, evaluated or not
-    elif cfg.execute == "top_component":
-        chosen = n_pool + gmm.weights.argmax(-1)
-    else:
-        chosen = best
-    plan_seq = cand_x[rows, chosen].reshape(B, H, A)
-    plan_r, plan_c = cand_r[rows, chosen], cand_c[rows, chosen]
+        return torch.full_like(best, n_pool)  # CEM executes its final mean, evaluated or not
+    if cfg.execute == "top_component":
+        return n_pool + gmm.weights.argmax(-1)
+    return best
+
+
+@torch.no_grad()
+def plan(
+    dynamics: LatentDynamics,
+    state: State,
+    obs: torch.Tensor,
+    cfg: PlannerConfig,
+    *,
+    generator: torch.Generator,
+    actor: LatentActor | None = None,
+    rule: RuleExpert | None = None,
+    router: Router | None = None,
+    memory: PlannerMemory | None = None,
+    lagrange_lambda: float = 0.0,
+    critic: Critic | None = None,
+    prev_action: torch.Tensor | None = None,
+) -> PlanResult:
+    """One GMM-CCEM decision for B envs (module docstring), in stages: route (I), propose and roll
+    out (II), constraint check and elites (III), refit (IV), then execute the chosen plan's first
+    action. Longer than 60 lines for its arguments, documented here, and the trace it returns
+    field by field; each stage is a function of its own.
+
+    Args:
+        dynamics: the world model (:class:`LatentDynamics`).
+        state: current latent state, every tensor ``(B, ...)`` (the posterior after ``o_t``).
+        obs: ``(B, D)`` the real normalised observation ``o_t`` (the rule expert's first step).
+        cfg: planner settings (ablation switches included).
+        generator: all randomness is drawn from it (and passed to ``img_step`` if it takes one).
+        actor: the long-term expert's policy; required when ``cfg.use_rl_expert``.
+        rule: the IDM-MOBIL expert; required when ``cfg.use_rule_expert``.
+        router: the gating network; required unless ``cfg.uniform_router``.
+        memory: the previous decision's :class:`PlannerMemory` (None or invalid entries: prior).
+        lagrange_lambda: lambda >= 0 (terminal value and advantage; module docstring).
+        critic: ``feat -> (v_r, v_c)``; required when ``cfg.terminal_value``.
+        prev_action: ``(B, A)`` the action executed before ``o_t`` (the comfort term's ``a_{-1}``;
+            zeros when None).
+    """
+    _check_parts(cfg, actor, rule, router, critic, lagrange_lambda)
+    feat0 = dynamics.features(state)
+    B = feat0.shape[0]
+    assert obs.shape[0] == B, f"obs batch {obs.shape[0]} != state batch {B}"
+    H, A, N, E, M = cfg.horizon, cfg.action_dim, cfg.candidates, cfg.elites, cfg.n_components
+    dev = feat0.device
+    enabled = cfg.enabled(dev)
+    kernel = None if cfg.kernel == "reference" else packed(dynamics, compiled=cfg.kernel == "compiled")
+    roll = _Roll(dynamics, state, cfg, generator, obs, critic, lagrange_lambda, prev_action, kernel)
+
+    # Stage I: router weights -> candidate split
+    weights, budget, g_summary, u_prev = _route(cfg, router, feat0, memory, enabled)
+    expert0, pos0 = slot_experts(budget)
+
+    # Stage II (first iteration): proposals from the experts' mixture, rolled out
+    mem_gmm, x_mem, rule_noise = _first_proposals(cfg, memory, expert0, pos0, feat0, generator)
+    rule_prop = RuleProposals(rule, cfg.rule_imagined) if (cfg.use_rule_expert and rule is not None) else None
+    acts, ret, cost = roll(x_mem.reshape(B, N, H, A), expert0, actor, rule_prop, rule_noise)
+    labels = expert0
+    first_acts, first_ret, first_cost = acts[:, :, 0], ret, cost
+    carry: _Pool | None = None
+    gmm: GMM | None = None
+    comp_label = torch.empty(0)  # (B, M, K) expert shares per GMM component (lineage)
+    fallback_iters = torch.zeros(B, dtype=torch.long, device=dev)
+
+    for it in range(cfg.iterations):
+        if it > 0:  # Stage II (later iterations): sample the refit GMM, labels by lineage
+            assert gmm is not None
+            x, labels = _resample(gmm, comp_label, cfg, generator)
+            acts, ret, cost = roll(x)
+        pool, elites = _select_elites(_Pool(acts.reshape(B, N, H * A), ret, cost, labels), carry, cfg)  # III
+        carry = elites.carry
+        fallback_iters = fallback_iters + elites.fallback.long()
+        gmm, comp_label, onehot = _refit(elites, gmm, mem_gmm, memory, enabled, cfg, generator)  # IV
+
+    # receding horizon: evaluate the final GMM's means, pick the plan, U_t
+    assert gmm is not None
+    gmm = _final_means(gmm, mem_gmm, memory, cfg)
+    mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
+    _, mean_r, mean_c = roll(mean_x.reshape(B, M, H, A))
+    chosen = _choose(pool, _Pool(mean_x, mean_r, mean_c, labels[:, :M]), gmm, cfg)
+    rows = torch.arange(B, device=dev)
+    plan_seq = torch.cat([pool.x, mean_x], 1)[rows, chosen].reshape(B, H, A)
+    plan_r, plan_c = (
+        torch.cat([pool.r, mean_r], 1)[rows, chosen],
+        torch.cat([pool.c, mean_c], 1)[rows, chosen],
+    )
     uncertainty = entropy_kl(gmm)
     j_first = first_ret - lagrange_lambda * first_cost
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)
     new_memory = PlannerMemory(gmm, uncertainty, torch.ones(B, dtype=torch.bool, device=dev), H, A)
-    plan_feasible = plan_c <= cfg.cost_budget
-    action = plan_seq[:, 0]  # receding horizon: the chosen plan's first action, as it is
     trace = PlanTrace(
         router_weights=weights,
         budget=budget,
         g_summary=g_summary,
         u_prev=u_prev,
         uncertainty=uncertainty,
-        uncertainty_per_dim=uncertainty / D,
-        elite_expert=elite_l,
+        uncertainty_per_dim=uncertainty / (H * A),
+        elite_expert=elites.labels,
         elite_share=onehot.mean(1),
-        elite_first_actions=elite_x.reshape(B, E, H, A)[:, :, 0],
-        feasible_count=n_feasible,
-        fallback=fallback,
+        elite_first_actions=elites.x.reshape(B, E, H, A)[:, :, 0],
+        feasible_count=elites.n_feasible,
+        fallback=elites.fallback,
         fallback_iterations=fallback_iters,
         gmm_weights=gmm.weights,
         gmm_means=gmm.means.reshape(B, M, H, A),
@@ -727,8 +821,8 @@ def plan(
         candidate_expert=expert0,
         plan_return=plan_r,
         plan_cost=plan_c,
-        plan_feasible=plan_feasible,
+        plan_feasible=plan_c <= cfg.cost_budget,
         advantage=advantage,
         plan=plan_seq,
     )
-    return PlanResult(action, new_memory, trace)
+    return PlanResult(plan_seq[:, 0], new_memory, trace)  # receding horizon: the first action, as it is

@@ -133,7 +133,11 @@ class RuleExpert:
         return mean, torch.full_like(mean, self.cfg.std)
 
     def decide(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Return ``(action (..., 2), target_lane (...,) long)``."""
+        """Return ``(action (..., 2), target_lane (...,) long)``.
+
+        Longer than 60 lines on purpose: one vectorised pass in the order IDM-MOBIL defines it
+        (leader and follower per lane, IDM in every lane, MOBIL's lane choice, the longitudinal and
+        the lateral command), whose sections share some twenty per-lane tensors."""
         lay, cfg = self.layout, self.cfg
         if obs.shape[-1] != lay.obs_dim:
             raise ValueError(f"observation has {obs.shape[-1]} features, layout expects {lay.obs_dim}")

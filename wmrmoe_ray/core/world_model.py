@@ -319,6 +319,8 @@ class RSSMWorldModel(nn.Module):
         - each posterior class drawn from its unimix probabilities themselves (``obs_step`` takes
           the softmax of their logarithm: the same distribution) and the GRU's gates written with
           one ``lerp`` and the update gate's ``-1`` folded into its normalisation's bias.
+
+        Over 60 lines for this explanation; the body is the three parts above.
         """
         b, t = is_first.shape
         assert obs.shape[:2] == (b, t) and prev_action.shape[:2] == (b, t), (obs.shape, prev_action.shape)

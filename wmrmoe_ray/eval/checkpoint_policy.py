@@ -16,7 +16,12 @@ import torch
 from wmrmoe_ray.core.experts import EXPERT_NAMES
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
-from wmrmoe_ray.rllib.policy_file import POLICY_FILE, is_preloaded, load_policy_payload
+from wmrmoe_ray.rllib.policy_file import (
+    POLICY_FILE,
+    is_preloaded,
+    load_policy_payload,
+    resolve_checkpoint_dir,
+)
 
 
 def build_agent(
@@ -155,17 +160,6 @@ class CheckpointPolicy:
 
     def episode_stats(self) -> dict[str, float]:
         return self._batch.episode_stats(0)
-
-
-def resolve_checkpoint_dir(path: str) -> str:
-    """A checkpoint directory, or a run directory whose ``checkpoint/`` is one (its policy file on
-    disk, or preloaded: rllib/policy_file.py)."""
-    if is_preloaded(path) or os.path.isfile(os.path.join(path, POLICY_FILE)):
-        return path
-    inner = os.path.join(path, "checkpoint")
-    if os.path.isfile(os.path.join(inner, POLICY_FILE)):
-        return inner
-    return path
 
 
 def _is_checkpoint(path: str) -> bool:

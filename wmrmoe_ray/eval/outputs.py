@@ -35,7 +35,7 @@ def check_out_dir(
     return path
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -57,7 +57,7 @@ def write_json(path: Path, data: Any) -> None:
             json.dump(data, fh, indent=2, sort_keys=False, default=_json_default)
             fh.write("\n")
 
-    _atomic_write(path, w)
+    atomic_write(path, w)
 
 
 def write_text(path: Path, text: str) -> None:
@@ -65,7 +65,7 @@ def write_text(path: Path, text: str) -> None:
         with open(tmp, "w") as fh:
             fh.write(text)
 
-    _atomic_write(path, w)
+    atomic_write(path, w)
 
 
 def write_parquet(path: Path, records: list[dict[str, Any]]) -> None:
@@ -73,7 +73,7 @@ def write_parquet(path: Path, records: list[dict[str, Any]]) -> None:
     import pyarrow.parquet as pq
 
     table = pa.Table.from_pylist(records)
-    _atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def read_parquet_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:

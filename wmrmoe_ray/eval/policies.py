@@ -62,8 +62,7 @@ class PolicySpec:
         are returned as they are)."""
         if self.name != "checkpoint" or self.payload is not None:
             return self
-        from wmrmoe_ray.eval.checkpoint_policy import resolve_checkpoint_dir
-        from wmrmoe_ray.rllib.policy_file import read_policy_bytes
+        from wmrmoe_ray.rllib.policy_file import read_policy_bytes, resolve_checkpoint_dir
 
         data = read_policy_bytes(resolve_checkpoint_dir(self.path or ""))
         return PolicySpec(name=self.name, path=self.path, options=self.options, payload=data)

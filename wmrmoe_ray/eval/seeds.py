@@ -1,7 +1,7 @@
 """Seed banks. Evaluation seeds are fixed and disjoint from every training seed (DESIGN section 7).
 
 - training seeds: ``0 <= seed < EVAL_SEED_BASE``;
-- evaluation episode ``i`` of bank ``s`` (``wmrmoe eval --seed s``):
+- evaluation episode ``i`` of bank ``s`` (``wmrmoe eval --seed-bank s``):
   ``EVAL_SEED_BASE + s * BANK_SIZE + i``, the same seeds at every density so that densities and
   policies are compared on paired episodes.
 """

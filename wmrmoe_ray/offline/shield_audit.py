@@ -154,7 +154,7 @@ def render(r: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from wmrmoe_ray.cli import UsageError, parse_assignments
+    from wmrmoe_ray.cli.common import UsageError, parse_assignments
     from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
 
     p = audit_parser("python -m wmrmoe_ray.offline.shield_audit", __doc__ or "", 16, 1)

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from wmrmoe_ray.cli import UsageError, parse_assignments
+from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
 
 TARGETS = {"spearman": 0.7, "auroc": 0.9}
 MIN_TRAIN_STEPS = 20_000
@@ -62,7 +62,7 @@ DEFAULT_HORIZON, DEFAULT_GAMMA_C = 15, 0.97  # without --policy (with it: the ch
 POLICY_TARGETS = {"auroc": 0.95, "pre_collision_ratio": 0.5}
 POLICY_RESULT_FILES = ("results.json", "results.md", "heldout.parquet")
 BEHAVIOURS = ("explore", "collect", "plan")
-TRAINING_ONLY = ("steps", "eval_steps", "train_updates", "time_budget", "data", "model", "wm_set")
+TRAINING_ONLY = ("steps", "eval_steps", "train_updates", "time_budget", "data", "model", "method_set")
 POLICY_ONLY = (
     "episodes",
     "max_episodes",
@@ -118,8 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="world_model.pt of an earlier run: evaluate it, no training (needs --data)",
     )
     p.add_argument(
-        "--set", dest="wm_set", action="append", metavar="KEY=VALUE", help="WorldModelConfig override"
+        "--method-set",
+        dest="method_set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="world-model config override, a key of the method's world_model section without the "
+        "prefix (e.g. --method-set deter=64; repeatable)",
     )
+    refuse_renamed(p, "--set", "--method-set", "world-model config overrides KEY=VALUE")
     p.add_argument(
         "--collect-set",
         action="append",
@@ -192,7 +198,7 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
             args.model is None or args.data is not None,
             "--model needs --data (the episodes it is evaluated on).",
         ),
-        (args.model is None or not args.wm_set, "--model brings its own config; drop --set."),
+        (args.model is None or not args.method_set, "--model brings its own config; drop --method-set."),
         (args.model is None or Path(args.model).is_file(), f"--model {args.model} is not a file."),
     ]
     for ok, msg in checks:
@@ -210,7 +216,7 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
         missing = [f for f in ("train.parquet", "heldout.parquet") if not (data / f).exists()]
         if missing:
             raise UsageError(f"--data {data} lacks {', '.join(missing)} (written by an earlier wm-check).")
-    wm_cfg = from_mapping(WorldModelConfig, parse_assignments(args.wm_set, "--set", "deter=64"))
+    wm_cfg = from_mapping(WorldModelConfig, parse_assignments(args.method_set, "--method-set", "deter=64"))
     collect_cfg = from_mapping(
         CollectConfig, parse_assignments(args.collect_set, "--collect-set", "env.density=high")
     )
@@ -692,10 +698,9 @@ def prepare_policy(args: argparse.Namespace) -> dict[str, Any]:
     """Checkpoint mode: every check, and the checkpoint loaded, before any episode runs."""
     from wmrmoe_ray.core.strict_config import from_mapping
     from wmrmoe_ray.envs.config import CMDPConfig
-    from wmrmoe_ray.eval.checkpoint_policy import resolve_checkpoint_dir
     from wmrmoe_ray.eval.seeds import BANK_SIZE, MAX_BANK
     from wmrmoe_ray.offline.collect import MAX_SEED, CollectConfig
-    from wmrmoe_ray.rllib.policy_file import POLICY_FILE
+    from wmrmoe_ray.rllib.policy_file import POLICY_FILE, resolve_checkpoint_dir
 
     stray = _explicit(args, TRAINING_ONLY)
     if stray:

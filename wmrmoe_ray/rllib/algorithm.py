@@ -286,7 +286,9 @@ class WMRMoE(Algorithm):
             runner_s = sample_s * max(runners, 1)
             self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
             by_runner = [(None, episodes)]
+        t_ingest = time.perf_counter()
         new_steps = sum(self.stager.add_chunks(eps, source=rid) for rid, eps in by_runner)
+        ingest_s = time.perf_counter() - t_ingest  # the driver's cost of taking the fragments in
         self._env_steps += new_steps
         for ep in self.stager.pop_finished():
             self._recent_disc_cost = ([*self._recent_disc_cost, ep["discounted_cost"]])[-100:]
@@ -323,10 +325,13 @@ class WMRMoE(Algorithm):
                     f"{(owed - i - 1) / rate:.0f} s left)"
                 )
         learn_s = time.perf_counter() - t0
+        sync_s = 0.0  # the driver's cost of the weight sync (the runners apply it between fragments)
         if owed > 0:
+            t_sync = time.perf_counter()
             self.env_runner_group.sync_weights(
                 from_worker_or_learner_group=self.learner_group, inference_only=True
             )
+            sync_s = time.perf_counter() - t_sync
         self._send_env_steps()
         end = time.perf_counter()
         wall = end - t_iter
@@ -350,6 +355,9 @@ class WMRMoE(Algorithm):
                 "wmrmoe/updates_this_iter": max(owed, 0),
                 "wmrmoe/sample_s": sample_s,
                 "wmrmoe/learn_s": learn_s,
+                "wmrmoe/ingest_s": ingest_s,
+                "wmrmoe/sync_s": sync_s,
+                "wmrmoe/new_env_steps": new_steps,
                 "wmrmoe/iter_s": wall,
                 "wmrmoe/sampling_utilisation": self._busy["sample_s"] / max(self._busy["wall_s"], 1e-9),
                 "wmrmoe/learning_utilisation": self._busy["learn_s"] / max(self._busy["wall_s"], 1e-9),

@@ -35,6 +35,17 @@ def is_preloaded(path: str) -> bool:
     return os.path.normpath(path) in _PRELOADED
 
 
+def resolve_checkpoint_dir(path: str) -> str:
+    """A checkpoint directory, or a run directory whose ``checkpoint/`` is one (its policy file on
+    disk, or preloaded)."""
+    if is_preloaded(path) or os.path.isfile(os.path.join(path, POLICY_FILE)):
+        return path
+    inner = os.path.join(path, "checkpoint")
+    if os.path.isfile(os.path.join(inner, POLICY_FILE)):
+        return inner
+    return path
+
+
 def save_policy(
     path: str, module_state: dict[str, Any], method: dict[str, Any], env_config: dict[str, Any]
 ) -> None:

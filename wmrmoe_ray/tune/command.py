@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.cli import UsageError, parse_assignments
+from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -34,12 +34,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evaluation workers")
     p.add_argument(
-        "--set",
+        "--spec-set",
         dest="spec_set",
         action="append",
         metavar="KEY=VALUE",
-        help="sweep-file override, e.g. --set runners.num_env_runners=4 (repeatable)",
+        help="sweep-file override, e.g. --spec-set runners.num_env_runners=4 (repeatable)",
     )
+    refuse_renamed(p, "--set", "--spec-set", "sweep-file overrides KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_tune)
 
@@ -51,7 +52,9 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
     from wmrmoe_ray.tune.spec import load_spec
 
     try:
-        spec = load_spec(args.file, smoke=args.smoke, overrides=parse_assignments(args.spec_set, "--set"))
+        spec = load_spec(
+            args.file, smoke=args.smoke, overrides=parse_assignments(args.spec_set, "--spec-set")
+        )
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
     if args.workers < 1:
@@ -123,7 +126,7 @@ def _check_same_spec(out: Path, spec: Any) -> None:
             f"--resume: the sweep spec differs from the one {out} started with ("
             + "; ".join(diff[:8])
             + (f"; and {len(diff) - 8} more" if len(diff) > 8 else "")
-            + "). Resume with the same file, --smoke and --set, or start a new --out."
+            + "). Resume with the same file, --smoke and --spec-set, or start a new --out."
         )
 
 

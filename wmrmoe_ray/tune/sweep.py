@@ -141,7 +141,16 @@ def collect_trials(grid: Any) -> list[dict[str, Any]]:
                 "_checkpoint": result.checkpoint,  # the Checkpoint (its filesystem too), not saved
                 "metrics": {
                     k: result.metrics.get(k)
-                    for k in ("env_steps", "SR", "AER", "AEC", "lambda", "runner_nodes", "wall_s")
+                    for k in (
+                        "env_steps",
+                        "SR",
+                        "AER",
+                        "AEC",
+                        "lambda",
+                        "runner_nodes",
+                        "trial_node",
+                        "wall_s",
+                    )
                 },
             }
         )
@@ -259,6 +268,9 @@ def run_sweep(
         "criteria": criteria,
         "best": best,
         "runner_nodes": nodes,
+        "trial_nodes": sorted(
+            {str(t["metrics"]["trial_node"]) for t in trials if t["metrics"].get("trial_node")}
+        ),
         "wall_s": time.perf_counter() - t0,
         "argv": sys.argv,
     }

@@ -19,6 +19,33 @@ from wmrmoe_ray.tune.spec import cell_configs
 
 TRIAL_RESULT_KEYS = ("env_steps", "SR", "AER", "AEC", "lambda", "w_rl", "w_memory", "w_rule")
 
+# Fault injection for the tests (tests/test_tune_faults.py), read in the trial's process:
+#   WMRMOE_FAULT_TRIAL_RAISE_ONCE=DIR  the first trial to pass a checkpoint raises once after it
+#                                      (DIR/raised marks that it did), so Tune retries it from there
+#   WMRMOE_FAULT_TRIAL_FAIL_SEED=S     the trial of training seed S raises on every try
+RAISE_ONCE_ENV = "WMRMOE_FAULT_TRIAL_RAISE_ONCE"
+FAIL_SEED_ENV = "WMRMOE_FAULT_TRIAL_FAIL_SEED"
+
+
+class InjectedTrialFault(RuntimeError):
+    """Raised by the fault-injection hooks above, never otherwise."""
+
+
+def _inject_faults(seed: int, checkpointed: bool) -> None:
+    fail = os.environ.get(FAIL_SEED_ENV)
+    if fail not in (None, "") and int(fail) == seed:
+        raise InjectedTrialFault(f"{FAIL_SEED_ENV}={fail}: this trial fails on every try")
+    marker_dir = os.environ.get(RAISE_ONCE_ENV)
+    if marker_dir and checkpointed:
+        marker = os.path.join(marker_dir, "raised")
+        try:
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)  # once per sweep, race-free
+        except FileExistsError:
+            return
+        os.write(fd, f"seed {seed}\n".encode())
+        os.close(fd)
+        raise InjectedTrialFault(f"{RAISE_ONCE_ENV}: raised once after a checkpoint (seed {seed})")
+
 
 def build_algo_config(method: Any, env_cfg: Any, runners: Any) -> Any:
     from wmrmoe_ray.envs import ENV_ID
@@ -58,19 +85,26 @@ def train_trial(config: dict[str, Any]) -> None:
     algo = algo_cfg.build_algo()
     try:
         ckpt = tune.get_checkpoint()
-        if ckpt is not None:
+        if ckpt is not None:  # a resumed sweep, or Tune's retry of a trial that raised
             with ckpt.as_directory() as path:
                 verify_manifest(path)  # before its pickled state runs (rllib/manifest.py)
                 algo.restore_from_path(path)
+        restored_env_steps = int(algo._env_steps)
+        seed = int(method.training.seed)
+        checkpointed = False
         runner_nodes = sorted(
             {r["node_id"] for r in runner_locations(algo)} or {ray.get_runtime_context().get_node_id()}
         )
+        trial_node = ray.get_runtime_context().get_node_id()  # where this trial's learner runs
         t0 = time.perf_counter()
         stop = spec.budget.stop_env_steps
         while algo._env_steps < stop:
+            _inject_faults(seed, checkpointed)
             result = algo.train()
             row = result_row(result, time.perf_counter() - t0)
             row["runner_nodes"] = ",".join(runner_nodes)
+            row["trial_node"] = trial_node
+            row["restored_env_steps"] = restored_env_steps  # 0 unless it continued a checkpoint
             done = algo._env_steps >= stop
             if done or algo.iteration % spec.budget.checkpoint_every == 0:
                 with tempfile.TemporaryDirectory() as tmp:
@@ -78,6 +112,7 @@ def train_trial(config: dict[str, Any]) -> None:
                     algo.save_to_path(path)
                     write_manifest(path)
                     tune.report(row, checkpoint=tune.Checkpoint.from_directory(path))
+                checkpointed = True
             else:
                 tune.report(row)
     finally:

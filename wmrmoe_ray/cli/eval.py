@@ -1,9 +1,4 @@
-"""The ``wmrmoe`` command.
-
-Every subcommand validates all of its input (config keys and ranges, policy names, output
-directories, cluster addresses) before Ray starts, and never overwrites earlier results without
-``--overwrite``.
-"""
+"""``wmrmoe eval``: evaluate a policy on seeded episodes through the harness (Ray actors)."""
 
 from __future__ import annotations
 
@@ -11,81 +6,24 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import sys
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from wmrmoe_ray.cluster import ClusterError
-from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
+from wmrmoe_ray.cli.common import (
+    UsageError,
+    load_config_file,
+    parse_assignments,
+    refuse_renamed,
+    versions,
+)
+from wmrmoe_ray.core.strict_config import deep_merge
 from wmrmoe_ray.eval.harness import DEFAULT_BATCH as DEFAULT_EVAL_BATCH
-from wmrmoe_ray.eval.outputs import OutputExistsError
-
-
-class UsageError(ValueError):
-    """Bad command-line input; the message says how to fix it."""
-
-
-# -- shared parsing helpers -------------------------------------------------------------------
-def parse_assignments(
-    items: Sequence[str] | None, what: str, example: str = "vehicles_count=20"
-) -> dict[str, Any]:
-    """``["a=1", "reward.w_c=0.5"]`` -> nested dict with YAML-typed values."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise UsageError(f"{what} {item!r} must look like KEY=VALUE (e.g. {example}).")
-        try:
-            value = yaml.safe_load(raw) if raw != "" else ""
-        except yaml.YAMLError as exc:
-            raise UsageError(f"{what} {item!r}: cannot parse the value ({exc}).") from None
-        node = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise UsageError(f"{what} {item!r} conflicts with an earlier assignment.")
-        node[parts[-1]] = value
-    return out
-
-
-def load_config_file(
-    path: str | None, flag: str = "--config", what: str = "env config keys"
-) -> dict[str, Any]:
-    """The mapping in the YAML file ``path`` (``{}`` for none); errors name ``flag``."""
-    if not path:
-        return {}
-    if not os.path.exists(path):
-        raise UsageError(f"{flag} {path!r} does not exist.")
-    try:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
-    except yaml.YAMLError as exc:
-        raise UsageError(f"{flag} {path!r} is not valid YAML: {exc}") from None
-    if not isinstance(data, dict):
-        raise UsageError(f"{flag} {path!r} must hold a mapping of {what}.")
-    return data
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for pkg in ("wmrmoe_ray", "ray", "torch", "highway-env", "gymnasium", "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 # -- wmrmoe eval ------------------------------------------------------------------------------
-def _eval_parser(sub: argparse._SubParsersAction) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval",
         help="evaluate a policy at one or more traffic densities",
@@ -120,15 +58,19 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--address", default=None, help="existing Ray cluster (host:port or auto); default: start a local Ray"
     )
-    p.add_argument("--seed", type=int, default=0, help="evaluation seed bank (default: 0)")
+    p.add_argument(
+        "--seed-bank", dest="seed", type=int, default=0, metavar="N", help="evaluation seed bank (default: 0)"
+    )
+    refuse_renamed(p, "--seed", "--seed-bank", "the evaluation seed bank N")
     p.add_argument("--config", default=None, help="YAML file of env config keys")
     p.add_argument(
-        "--set",
+        "--env-set",
         dest="env_set",
         action="append",
         metavar="KEY=VALUE",
-        help="env config override, repeatable (e.g. --set vehicles_count=20)",
+        help="env config override, repeatable (e.g. --env-set vehicles_count=20)",
     )
+    refuse_renamed(p, "--set", "--env-set", "env config overrides KEY=VALUE")
     p.add_argument(
         "--policy-option",
         action="append",
@@ -170,15 +112,15 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
     if not 1 <= args.batch <= 256:
         raise UsageError(f"--batch {args.batch}: give 1 (episode by episode) to 256 episodes per group.")
     if not 0 <= args.seed <= MAX_BANK:
-        raise UsageError(f"--seed {args.seed}: evaluation seed banks are 0..{MAX_BANK}.")
+        raise UsageError(f"--seed-bank {args.seed}: evaluation seed banks are 0..{MAX_BANK}.")
     densities = [d.strip() for d in str(args.density).split(",") if d.strip()]
     if not densities:
         raise UsageError("--density is empty; use e.g. low,medium,high.")
     if len(set(densities)) != len(densities):
         raise UsageError(f"--density {args.density!r} names a density twice.")
-    base = deep_merge(load_config_file(args.config), parse_assignments(args.env_set, "--set"))
+    base = deep_merge(load_config_file(args.config), parse_assignments(args.env_set, "--env-set"))
     if "density" in base:
-        raise UsageError("set the density with --density, not in --config/--set.")
+        raise UsageError("set the density with --density, not in --config/--env-set.")
     configs = []
     for d in densities:
         try:
@@ -323,90 +265,3 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(table)
     print(f"wall time {wall:.1f} s, {len(records)} episodes on {args.workers} worker(s); results in {out}/")
     return 0
-
-
-# -- commands implemented in their own modules ----------------------------------------------
-DELEGATED = {
-    # "wmrmoe <name> ARGS..." -> <module>.main(ARGS) -> exit code; each parses its own arguments
-    "bench env": ("wmrmoe_ray.bench.env", "steps/s of the stock and fast simulators"),
-    "bench planner": ("wmrmoe_ray.bench.planner", "planning latency and achieved FLOP/s"),
-    "bench train": ("wmrmoe_ray.bench.train", "sampling, learner and memory figures of training"),
-    "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
-    "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
-    "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
-}
-
-
-def _entry(spec: str) -> Any:
-    """``"package.module"`` -> its ``main``; ``"package.module:func"`` -> ``func``."""
-    import importlib
-
-    module, _, func = spec.partition(":")
-    return getattr(importlib.import_module(module), func or "main")
-
-
-def _delegate(args: argparse.Namespace) -> int:
-    return int(_entry(args.delegate_module)(args.rest) or 0)
-
-
-def _delegated_parsers(sub: argparse._SubParsersAction) -> None:
-    groups: dict[str, argparse._SubParsersAction] = {}
-    for name, (module, help_text) in DELEGATED.items():
-        words = name.split()
-        target = sub
-        if len(words) == 2:
-            if words[0] not in groups:
-                group = sub.add_parser(words[0], help=f"{words[0]} commands")
-                groups[words[0]] = group.add_subparsers(dest="subcommand", required=True)
-            target = groups[words[0]]
-        p = target.add_parser(words[-1], help=help_text, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=_delegate, delegate_module=module)
-
-
-# -- entry point ------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="wmrmoe", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    _eval_parser(sub)
-    from wmrmoe_ray.training import add_parser as _train_parser
-
-    _train_parser(sub)
-    from wmrmoe_ray.tune.command import add_parser as _tune_parser
-
-    _tune_parser(sub)
-    _delegated_parsers(sub)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    for name, (module, _) in DELEGATED.items():
-        words = name.split()
-        if argv[: len(words)] == words:
-            # the module parses its own arguments (argparse.REMAINDER would drop leading options)
-            return int(_entry(module)(argv[len(words) :]) or 0)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (UsageError, ConfigError, ClusterError, OutputExistsError) as exc:
-        print(f"wmrmoe {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        if args.command == "eval" and (Path(args.out) / PARTIAL_FILE).exists():
-            print(
-                f"wmrmoe eval: interrupted; the finished episodes are kept in {args.out}/{PARTIAL_FILE} "
-                "(continue with the same arguments and --resume).",
-                file=sys.stderr,
-            )
-        else:
-            print(f"wmrmoe {args.command}: interrupted; nothing was written.", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    # run the importable module, so that its exception classes are the ones other modules raise
-    from wmrmoe_ray.cli import main as _main
-
-    sys.exit(_main())
