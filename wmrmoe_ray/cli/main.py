@@ -34,6 +34,7 @@ DELEGATED = {
     "bench soak": ("wmrmoe_ray.bench.soak", "memory of the driver and runners over a long training run"),
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
     "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
+    "report table": ("wmrmoe_ray.report.table", "one table of saved evaluation summaries (results/)"),
     "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
 }
 

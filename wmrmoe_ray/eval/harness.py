@@ -25,7 +25,7 @@ from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import PolicySpec
 from wmrmoe_ray.eval.seeds import eval_seeds
 
-# episodes per group for batched policies (README "Planner latency": B = 8 costs 3.1x B = 1)
+# episodes per group for batched policies (docs/EXPERIMENTS.md "Planner latency": B = 8 costs 3.1x B = 1)
 DEFAULT_BATCH = 8
 
 
