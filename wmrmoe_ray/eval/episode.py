@@ -8,7 +8,7 @@ for all of the group's live episodes). Both build the same per-episode record.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -84,16 +84,26 @@ class EpisodeRecorder:
         return record
 
 
-def run_episode(env: Any, policy: Policy, seed: int) -> dict[str, Any]:
-    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; the per-episode record."""
+StepHook = Callable[[int, np.ndarray, np.ndarray, np.ndarray, float, dict[str, Any]], None]
+
+
+def run_episode(env: Any, policy: Policy, seed: int, on_step: StepHook | None = None) -> dict[str, Any]:
+    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; the per-episode record.
+
+    The one episode loop: the harness, the crash and shield audits use it. ``on_step(t, obs,
+    action, next_obs, reward, info)`` is called after each step with the observation the action was
+    chosen on, the one it led to and the step's info (the audits read the policy's trace there)."""
     obs, info = env.reset(seed=seed)
     policy.reset(seed=seed, info=info)
     rec = EpisodeRecorder(seed, info)
-    done = False
+    done, t = False, 0
     while not done:
         action = policy.act(obs)
-        obs, reward, terminated, truncated, step_info = env.step(action)
+        next_obs, reward, terminated, truncated, step_info = env.step(action)
         rec.add(reward, step_info)
+        if on_step is not None:
+            on_step(t, obs, np.asarray(action), next_obs, float(reward), step_info)
+        obs, t = next_obs, t + 1
         done = terminated or truncated
     rec.finish()
     return rec.record(policy.episode_stats())

@@ -88,6 +88,50 @@ def episode_seed(seed: int, index: int, heldout: bool) -> int:
     return seed * SEED_STRIDE + (HELDOUT_OFFSET if heldout else 0) + index
 
 
+class _Behaviour:
+    """The collection's behaviour policy for one episode (module docstring): the (possibly
+    aggressive) rule expert plus Ornstein-Uhlenbeck noise, with random bursts; ``in_burst`` says
+    whether the last action was a burst's. Draws from ``rng`` in a fixed order per step."""
+
+    def __init__(self, cfg: CollectConfig, expert: Any, rng: np.random.Generator, sigma: float) -> None:
+        self.cfg, self.expert, self.rng = cfg, expert, rng
+        self.scale = np.asarray(cfg.noise_scale) * sigma
+        self.ou = np.zeros(2)
+        self.burst_left, self.burst_action = 0, np.zeros(2)
+        self.in_burst = False
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
+        pass
+
+    def episode_stats(self) -> dict[str, float]:
+        return {}
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        import torch
+
+        cfg, rng = self.cfg, self.rng
+        with torch.no_grad():
+            rule = self.expert(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
+        self.ou = (
+            self.ou
+            - cfg.noise_theta * self.ou
+            + self.scale * np.sqrt(2 * cfg.noise_theta) * rng.standard_normal(2)
+        )
+        if self.burst_left == 0 and rng.random() < cfg.burst_prob:
+            self.burst_left = int(rng.integers(cfg.burst_len[0], cfg.burst_len[1] + 1))
+            if rng.random() < 0.5:  # swerve
+                self.burst_action = np.array(
+                    [rng.uniform(-1.0, 1.0), rng.uniform(-cfg.burst_steer, cfg.burst_steer)]
+                )
+            else:  # mostly speeding up into the leader, sometimes braking in front of the follower
+                acc = rng.uniform(0.3, 1.0) if rng.random() < 0.75 else rng.uniform(-1.0, -0.3)
+                self.burst_action = np.array([acc, 0.0])
+        self.in_burst = self.burst_left > 0
+        action = self.burst_action if self.in_burst else np.clip(rule + self.ou, -1.0, 1.0)
+        self.burst_left = max(self.burst_left - 1, 0)
+        return action
+
+
 def run_episode(
     cfg: CollectConfig, seed: int, index: int, heldout: bool, env_seed: int | None = None
 ) -> list[dict[str, Any]]:
@@ -95,11 +139,13 @@ def run_episode(
 
     ``env_seed`` replaces :func:`episode_seed` as the env's seed (``wm-check --policy`` passes
     evaluation seeds, wmrmoe_ray/eval/seeds.py); the behaviour noise still follows ``(seed, index)``.
+    The steps go through the harness's one episode loop (:func:`wmrmoe_ray.eval.episode.run_episode`).
     """
     import torch
 
     from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+    from wmrmoe_ray.eval.episode import run_episode as run_one
 
     torch.set_num_threads(1)
     density = cfg.densities[index % len(cfg.densities)]
@@ -119,11 +165,9 @@ def run_episode(
             overlap_margin=0.0,
             assume_unseen_follower=False,
         )
-    expert = RuleExpert(env.layout, rule_cfg)
-    obs, _ = env.reset(seed=env_seed)
-    split = "heldout" if heldout else "train"
+    behaviour = _Behaviour(cfg, RuleExpert(env.layout, rule_cfg), rng, sigma)
     base = {
-        "split": split,
+        "split": "heldout" if heldout else "train",
         "episode": env_seed,
         "density": density,
         "noise_std": sigma,
@@ -131,70 +175,44 @@ def run_episode(
         "simulator": env.cmdp.simulator,
     }
     rows: list[dict[str, Any]] = []
-    prev_action = np.zeros(2)
-    reward, cost = 0.0, 0.0
-    info: dict[str, Any] = {}
-    ou = np.zeros(2)
-    scale = np.asarray(cfg.noise_scale) * sigma
-    burst_left, burst_action = 0, np.zeros(2)
-    t = 0
-    while True:
-        with torch.no_grad():
-            rule = expert(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-        ou = ou - cfg.noise_theta * ou + scale * np.sqrt(2 * cfg.noise_theta) * rng.standard_normal(2)
-        if burst_left == 0 and rng.random() < cfg.burst_prob:
-            burst_left = int(rng.integers(cfg.burst_len[0], cfg.burst_len[1] + 1))
-            if rng.random() < 0.5:  # swerve
-                burst_action = np.array(
-                    [rng.uniform(-1.0, 1.0), rng.uniform(-cfg.burst_steer, cfg.burst_steer)]
-                )
-            else:  # mostly speeding up into the leader, sometimes braking in front of the follower
-                acc = rng.uniform(0.3, 1.0) if rng.random() < 0.75 else rng.uniform(-1.0, -0.3)
-                burst_action = np.array([acc, 0.0])
-        in_burst = burst_left > 0
-        action = burst_action if in_burst else np.clip(rule + ou, -1.0, 1.0)
-        burst_left = max(burst_left - 1, 0)
-        row = {
+    last: dict[str, Any] = {"prev_action": np.zeros(2), "reward": 0.0, "info": {}}
+
+    def row(t: int, obs: np.ndarray, action: np.ndarray, **extra: Any) -> dict[str, Any]:
+        info = last["info"]
+        return {
             **base,
             "t": t,
             "obs": obs.astype(np.float32).tolist(),
-            "prev_action": prev_action.astype(np.float32).tolist(),
+            "prev_action": last["prev_action"].astype(np.float32).tolist(),
             "action": action.astype(np.float32).tolist(),
-            "reward": reward,
-            "cost": cost,
+            "reward": last["reward"],
+            "cost": float(info.get("cost", 0.0)),
             "cost_drf": float(info.get("cost_drf", 0.0)),
             "crashed": bool(info.get("crashed", False)),
             "offroad": bool(info.get("offroad", False)),
-            "is_first": t == 0,
-            "is_last": False,
-            "cont": 1.0,
-            "burst": bool(in_burst),
+            **extra,
         }
-        rows.append(row)
-        obs, reward, terminated, truncated, info = env.step(action)
-        cost = float(info["cost"])
-        prev_action = action
-        t += 1
-        if terminated or truncated:
-            rows.append(
-                {
-                    **base,
-                    "t": t,
-                    "obs": obs.astype(np.float32).tolist(),
-                    "prev_action": prev_action.astype(np.float32).tolist(),
-                    "action": [0.0, 0.0],
-                    "reward": float(reward),
-                    "cost": cost,
-                    "cost_drf": float(info["cost_drf"]),
-                    "crashed": bool(info["crashed"]),
-                    "offroad": bool(info["offroad"]),
-                    "is_first": False,
-                    "is_last": True,
-                    "cont": 0.0 if terminated else 1.0,
-                    "burst": False,
-                }
-            )
-            break
+
+    def on_step(t: int, obs: Any, action: Any, nxt: Any, reward: float, info: dict[str, Any]) -> None:
+        rows.append(
+            row(t, obs, action, is_first=t == 0, is_last=False, cont=1.0, burst=bool(behaviour.in_burst))
+        )
+        last.update(prev_action=action, reward=reward, info=info)
+        last["next_obs"], last["t"] = nxt, t + 1
+
+    run_one(env, behaviour, env_seed, on_step)
+    terminated = bool(last["info"]["crashed"] or last["info"]["offroad"])
+    rows.append(
+        row(
+            last["t"],
+            last["next_obs"],
+            np.zeros(2),
+            is_first=False,
+            is_last=True,
+            cont=0.0 if terminated else 1.0,
+            burst=False,
+        )
+    )
     env.close()
     return rows
 

@@ -32,6 +32,7 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
+    from wmrmoe_ray.eval.episode import run_episode
     from wmrmoe_ray.eval.seeds import eval_seeds
 
     policy = CheckpointPolicy(policy_path, CMDPConfig(), {})  # the policy does not read env_cfg
@@ -42,13 +43,11 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
     steps: list[dict[str, Any]] = []
     episodes_out = []
     for seed in eval_seeds(episodes, seed_bank):
-        obs, info = env.reset(seed=seed)
-        policy.reset(seed=seed, info=info)
         ep: list[dict[str, Any]] = []
-        done = False
-        crashed = False
-        while not done:
-            obs, _, term, trunc, info = env.step(policy.act(obs))
+
+        def on_step(
+            t: int, obs: Any, action: Any, nxt: Any, reward: float, info: dict[str, Any], ep: list = ep
+        ) -> None:
             trace = policy.last_trace
             ep.append(
                 {
@@ -61,8 +60,8 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
                     "crashed": bool(info["crashed"]),
                 }
             )
-            crashed |= bool(info["crashed"])
-            done = bool(term or trunc)
+
+        crashed = bool(run_episode(env, policy, seed, on_step)["crashed"])
         costs = np.array([s["cost"] for s in ep])
         T = len(ep)
         crash_t = next((t for t, s in enumerate(ep) if s["crashed"]), None)

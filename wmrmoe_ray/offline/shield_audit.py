@@ -39,6 +39,7 @@ def audit(
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
+    from wmrmoe_ray.eval.episode import run_episode
     from wmrmoe_ray.eval.seeds import eval_seeds
 
     policy = CheckpointPolicy(policy_path, CMDPConfig(), options or {})
@@ -51,16 +52,18 @@ def audit(
     rows: list[dict[str, Any]] = []
     crashes = 0
     for seed in eval_seeds(episodes, seed_bank):
-        obs, info = env.reset(seed=seed)
-        policy.reset(seed=seed, info=info)
-        prev, prev_shielded, done = np.zeros(2), False, False
-        while not done:
+        last = {"prev": np.zeros(2), "shielded": False}
+
+        def on_step(
+            t: int, obs: Any, action: Any, nxt: Any, reward: float, info: dict[str, Any], last: dict = last
+        ) -> None:
+            nonlocal crashes
             with torch.no_grad():
                 safe = rule(torch.as_tensor(obs, dtype=torch.float32)[None]).clamp(-1.0, 1.0)[0]
-            action = np.asarray(policy.act(obs), dtype=np.float64).reshape(-1)
+            action = np.asarray(action, dtype=np.float64).reshape(-1)
             trace = policy.last_trace
             shielded = float(trace["shielded"][0]) > 0.5
-            obs, _, term, trunc, info = env.step(action)
+            prev, prev_shielded = last["prev"], last["shielded"]
             da, ds = np.abs(np.clip(action, -1.0, 1.0) - prev)
             group = "shield" if shielded else "plan"
             if shielded != prev_shielded:
@@ -79,9 +82,10 @@ def audit(
                     "env_comfort": float(info["reward_comf"]),
                 }
             )
-            prev, prev_shielded = np.clip(action, -1.0, 1.0), shielded
+            last["prev"], last["shielded"] = np.clip(action, -1.0, 1.0), shielded
             crashes += bool(info["crashed"])
-            done = bool(term or trunc)
+
+        run_episode(env, policy, seed, on_step)
     return _summarise(rows, episodes, crashes, policy_path, density, seed_bank, options or {})
 
 
