@@ -1,4 +1,4 @@
-"""Training-system benchmark (issue 5): sampling throughput, planner share, learner speed, memory.
+"""Training-system benchmark: sampling throughput, planner share, learner speed, memory.
 
 ``wmrmoe bench train [--preset cpu] [--seconds 60] [--json]`` measures, on this machine:
 

@@ -241,10 +241,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "router_start_steps": 16,
         },
     },
-    # The cpu preset is the paper's method at this machine's scale: it differs from "paper" in sizes
-    # only (tests/test_presets.py compares their keys). The planner's shape is the smallest the
-    # issue "the paper's method drives by itself" accepts (H = 15, N = 512, I = 2, M = 4); the
-    # model sizes are the earlier cpu preset's (docs/PLANNER.md "Measured figures").
+    # the paper's method at this machine's scale: sizes only differ from "paper" (docs/decisions/0006)
     "cpu": {
         "world_model": {
             "deter": 64,
@@ -258,15 +255,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "expert": {"hidden": 64, "critic_hidden": 64},
         "planner": {"horizon": 15, "candidates": 512, "iterations": 2, "elites": 64, "components": 4},
         "router": {"hidden": 32},
-        # The world model trains on 40 000 exploring prefill steps (2 500 updates at the training
-        # ratio; docs/WORLD_MODEL.md: about 3 000 updates give a usable cost model) and 8 000 more
-        # before the planner relies on it (measured: with 250-400 updates it drove off the road).
+        # the world model learns from an exploring prefill before the planner acts (docs/decisions/0001)
         "training": {
             "prefill_steps": 40_000,
             "planner_start_steps": 48_000,
             "router_start_steps": 48_000,
             "imagine_starts": 256,  # a random quarter of the B x T = 1024 posteriors (halves an update)
-            "cost_replay_fraction": 0.25,  # 4 of 16 windows around a collision / departure row
+            "cost_replay_fraction": 0.25,  # windows around collisions (docs/decisions/0002)
         },
     },
     "paper": {
@@ -289,7 +284,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "em_iters": 3,
         },
         "router": {"hidden": 128},
-        # the same deviation from the paper as the cpu preset (docs/TRAINING.md): cost-prioritised replay
+        # the same deviation from the paper as the cpu preset (docs/decisions/0002)
         "training": {"cost_replay_fraction": 0.25},
     },
 }

@@ -1,4 +1,4 @@
-"""World-model offline check (issue 4 item 9): open-loop prediction quality on held-out episodes.
+"""World-model offline check: open-loop prediction quality on held-out episodes.
 
 ``wmrmoe wm-check --out DIR [--steps 25000] [--train-updates 3000] [--seed 0]``
 
@@ -17,7 +17,7 @@
    at constant velocity from ``o_t``; cost = the env's own DRF on the extrapolated scene plus
    ``c_col`` on box overlap, ``c_out`` beyond a road edge, truncated at the first such event).
 
-Targets (issue 4 acceptance): Spearman >= 0.7, AUROC >= 0.9, after training on >= 20 000 steps.
+Targets: Spearman >= 0.7, AUROC >= 0.9, after training on >= 20 000 steps.
 ``gamma_c = 0.97`` by default: over H = 15 the last step still weighs 0.65, so late events count.
 Writes ``results.json``, ``results.md``, ``world_model.pt`` (and the collected Parquet files) in ``--out``.
 
