@@ -61,6 +61,17 @@ def free_port():
         return s.getsockname()[1]
 
 
+def agent_ports():
+    """Free ports for a node's agents: their defaults (e.g. the job agent's 52365) are taken by any
+    other Ray on the machine (a training run's embedded one), and the job server then has no agent."""
+    return [
+        f"--dashboard-agent-listen-port={free_port()}",
+        f"--dashboard-agent-grpc-port={free_port()}",
+        f"--metrics-export-port={free_port()}",
+        f"--runtime-env-agent-port={free_port()}",
+    ]
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     home = tmp_path_factory.mktemp("rayhome")
@@ -77,16 +88,6 @@ def cluster(tmp_path_factory):
         return subprocess.run(
             [str(BIN / "ray"), *args], env=env, capture_output=True, text=True, check=check, timeout=180, **kw
         )
-
-    def agent_ports():
-        # the agents' ports too: their defaults (e.g. the job agent's 52365) are taken by any other
-        # Ray on the machine (a training run's embedded one), and the job server then has no agent
-        return [
-            f"--dashboard-agent-listen-port={free_port()}",
-            f"--dashboard-agent-grpc-port={free_port()}",
-            f"--metrics-export-port={free_port()}",
-            f"--runtime-env-agent-port={free_port()}",
-        ]
 
     # every node has its own temp dir, so that teardown stops these nodes only (_stop_nodes)
     head_tmp = tempfile.mkdtemp(prefix="rh", dir="/tmp")

@@ -25,7 +25,7 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
-from tests.test_cluster import _stop_nodes, _wait_for_job_agent, free_port
+from tests.test_cluster import _stop_nodes, _wait_for_job_agent, agent_ports, free_port
 
 pytestmark = pytest.mark.ray
 
@@ -91,14 +91,6 @@ def isolated(tmp_path_factory):
             [str(BIN / "ray"), *args], env={**env, **(extra_env or {})}, capture_output=True, text=True,
             check=check, timeout=180,
         )  # fmt: skip
-
-    def agent_ports():
-        return [
-            f"--dashboard-agent-listen-port={free_port()}",
-            f"--dashboard-agent-grpc-port={free_port()}",
-            f"--metrics-export-port={free_port()}",
-            f"--runtime-env-agent-port={free_port()}",
-        ]
 
     try:
         _wait_port(moto_port)

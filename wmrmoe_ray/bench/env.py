@@ -82,7 +82,10 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def _run(env, steps: int, seed: int) -> None:
-    """``steps`` env steps of ``wander`` actions, resetting with consecutive seeds when done."""
+    """``steps`` env steps of ``wander`` actions, resetting with consecutive seeds when done.
+
+    Raw ``env.step`` calls on purpose, not the harness's episode loop (``eval.episode.run_episode``):
+    this times the simulator alone, without the per-step recording."""
     rng = np.random.default_rng(seed)
     scale = np.array([1.0, 0.1])
     env.reset(seed=seed)

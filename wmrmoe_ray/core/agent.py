@@ -21,7 +21,6 @@ Every mode updates the posterior, so switching modes mid-episode is seamless.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Literal
 
 import torch
@@ -30,7 +29,7 @@ from wmrmoe_ray.core.config import MethodConfig, MethodParts
 from wmrmoe_ray.core.experts import PlannerMemory
 from wmrmoe_ray.core.planner import plan
 from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
-from wmrmoe_ray.core.rule_expert import RuleExpert
+from wmrmoe_ray.core.rule_expert import RuleExpert, exploring_rule_config
 from wmrmoe_ray.core.safety import RuleSafetyLayer
 
 Mode = Literal["plan", "explore", "rule", "random"]
@@ -62,7 +61,7 @@ class Agent:
         t = cfg.training
         self._aggressive = RuleExpert(
             parts.rule.layout,
-            dataclasses.replace(
+            exploring_rule_config(
                 parts.rule.cfg, v0=t.prefill_aggressive_v0, time_wanted=t.prefill_aggressive_headway
             ),
         )

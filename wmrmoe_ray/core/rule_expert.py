@@ -29,7 +29,8 @@ The other vehicles' IDM uses the expert's own ``T, a, b, delta`` with ``v0`` = t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import torch
 
@@ -90,6 +91,15 @@ class RuleExpertConfig:
         check_range("rule.politeness", self.politeness, 0.0, 1.0)
         check_range("rule.b_safe", self.b_safe, 0.0)
         check_range("rule.std", self.std, 0.0, 1.0, lo_open=True)
+
+
+def exploring_rule_config(
+    base: RuleExpertConfig, *, v0: float, time_wanted: float, **overrides: Any
+) -> RuleExpertConfig:
+    """The aggressive IDM-MOBIL that exploration drives with (the training prefill and the offline
+    collection): ``base`` with a desired speed ``v0`` [m/s] above the traffic's, a short time
+    headway [s] and any further overrides (validated as any config)."""
+    return replace(base, v0=float(v0), time_wanted=float(time_wanted), **overrides)
 
 
 def idm_acceleration(

@@ -143,7 +143,7 @@ def run_episode(
     """
     import torch
 
-    from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig
+    from wmrmoe_ray.core.rule_expert import RuleExpert, RuleExpertConfig, exploring_rule_config
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
     from wmrmoe_ray.eval.episode import run_episode as run_one
 
@@ -156,7 +156,8 @@ def run_episode(
     aggressive = bool(rng.random() < cfg.aggressive_prob)
     rule_cfg = RuleExpertConfig()
     if aggressive:
-        rule_cfg = RuleExpertConfig(
+        rule_cfg = exploring_rule_config(
+            rule_cfg,
             v0=float(rng.uniform(*cfg.aggressive_v0)),
             time_wanted=float(rng.uniform(*cfg.aggressive_headway)),
             distance_wanted=float(rng.uniform(5.5, 8.0)),
