@@ -93,6 +93,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="continue an interrupted evaluation in --out (its finished episodes are kept)",
     )
+    p.add_argument(
+        "--record-trajectories",
+        type=int,
+        default=0,
+        metavar="N",
+        help="store every vehicle's pose per step for the first N episodes of each density in "
+        "trajectories.parquet (about 0.1 MB per episode; `wmrmoe report replay` animates them) (default: 0)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
@@ -107,6 +115,11 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: give at least 1 episode per density.")
+    if not 0 <= args.record_trajectories <= args.episodes:
+        raise UsageError(
+            f"--record-trajectories {args.record_trajectories}: give 0 to {args.episodes} "
+            "(the episodes per density)."
+        )
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: give at least 1 worker.")
     if not 1 <= args.batch <= 256:
@@ -150,6 +163,7 @@ def prepare_eval(args: argparse.Namespace) -> dict[str, Any]:
         "episodes": args.episodes,
         "seed_bank": args.seed,
         "batch": args.batch if spec.batches else 1,
+        "record_trajectories": args.record_trajectories,
     }
     partial, ident_file = out / PARTIAL_FILE, out / PARTIAL_IDENTITY
     if args.resume and args.overwrite:
@@ -227,7 +241,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     ray = init_ray(args.address, num_cpus=max(args.workers, os.cpu_count() or 1))
     try:
-        tasks = make_tasks(configs, args.episodes, args.seed)
+        tasks = make_tasks(configs, args.episodes, args.seed, record_first=args.record_trajectories)
         records = run_tasks(
             spec, tasks, args.workers, progress=not args.no_progress, batch=args.batch, done=done, on_job=keep
         )
@@ -255,6 +269,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
         "versions": versions(),
     }
     out.mkdir(parents=True, exist_ok=True)
+    trajectories = [
+        {
+            "density_level": r["density_level"],
+            "seed": r["seed"],
+            "episode": r["episode"],
+            **r.pop("trajectory"),
+        }
+        for r in records
+        if "trajectory" in r
+    ]
+    if trajectories:
+        write_parquet(out / "trajectories.parquet", trajectories)
+        meta["trajectories"] = {
+            "episodes": len(trajectories),
+            "bytes": (out / "trajectories.parquet").stat().st_size,
+        }
     write_parquet(out / "episodes.parquet", records)
     write_json(out / "summary.json", summary)
     table = markdown_table(summary, spec.label)

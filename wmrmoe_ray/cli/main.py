@@ -35,6 +35,8 @@ DELEGATED = {
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
     "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
     "report table": ("wmrmoe_ray.report.table", "one table of saved evaluation summaries (results/)"),
+    "report replay": ("wmrmoe_ray.report.replay", "an evaluated episode as an animated bird's-eye GIF"),
+    "report html": ("wmrmoe_ray.report.html", "one static page of results from saved records"),
     "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
 }
 

@@ -35,6 +35,24 @@ class EpisodeRecorder:
         self.distance = 0.0
         self.steps = 0
         self.wall_s = 0.0
+        self.trajectory: dict[str, list[Any]] | None = None  # poses per step, when recorded
+
+    def pose(self, env: Any, shielded: bool = False) -> None:
+        """Record every vehicle's pose now (``env.scene()``: x, y [m], heading [rad]) and whether a
+        safety layer's shield chose the action that led here."""
+        if self.trajectory is None:
+            self.trajectory = {"ego": [], "others": [], "shielded": []}
+        sc = env.scene()
+        self.trajectory["ego"].append(
+            [float(sc.ego_position[0]), float(sc.ego_position[1]), float(sc.ego_heading)]
+        )
+        others = (
+            np.concatenate([sc.position, sc.heading[:, None]], axis=1)
+            if len(sc.heading)
+            else np.empty((0, 3))
+        )
+        self.trajectory["others"].append(others.round(3).tolist())
+        self.trajectory["shielded"].append(bool(shielded))
 
     def add(self, reward: float, step_info: dict[str, Any]) -> None:
         self.ret += reward
@@ -81,26 +99,42 @@ class EpisodeRecorder:
             record[f"traffic_{name}"] = [float(v) for v in values]
         for key, value in policy_stats.items():
             record[f"policy_{key}"] = value
+        if self.trajectory is not None:
+            record["trajectory"] = self.trajectory  # cmd_eval moves it to trajectories.parquet
         return record
+
+
+def _shielded(policy: Any, row: int) -> bool:
+    """Whether the safety layer's shield chose row ``row``'s last action (False without a trace)."""
+    trace = getattr(policy, "last_trace", None) or {}
+    column = trace.get("shielded") if isinstance(trace, dict) else None
+    return bool(column is not None and float(column[row]) > 0.5)
 
 
 StepHook = Callable[[int, np.ndarray, np.ndarray, np.ndarray, float, dict[str, Any]], None]
 
 
-def run_episode(env: Any, policy: Policy, seed: int, on_step: StepHook | None = None) -> dict[str, Any]:
+def run_episode(
+    env: Any, policy: Policy, seed: int, on_step: StepHook | None = None, record_poses: bool = False
+) -> dict[str, Any]:
     """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; the per-episode record.
 
     The one episode loop: the harness, the crash and shield audits use it. ``on_step(t, obs,
     action, next_obs, reward, info)`` is called after each step with the observation the action was
-    chosen on, the one it led to and the step's info (the audits read the policy's trace there)."""
+    chosen on, the one it led to and the step's info (the audits read the policy's trace there).
+    ``record_poses``: the record carries every vehicle's pose at reset and after each step."""
     obs, info = env.reset(seed=seed)
     policy.reset(seed=seed, info=info)
     rec = EpisodeRecorder(seed, info)
+    if record_poses:
+        rec.pose(env)
     done, t = False, 0
     while not done:
         action = policy.act(obs)
         next_obs, reward, terminated, truncated, step_info = env.step(action)
         rec.add(reward, step_info)
+        if record_poses:
+            rec.pose(env, _shielded(policy, 0))
         if on_step is not None:
             on_step(t, obs, np.asarray(action), next_obs, float(reward), step_info)
         obs, t = next_obs, t + 1
@@ -109,7 +143,9 @@ def run_episode(env: Any, policy: Policy, seed: int, on_step: StepHook | None = 
     return rec.record(policy.episode_stats())
 
 
-def run_episode_group(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[int]) -> list[dict[str, Any]]:
+def run_episode_group(
+    envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[int], record_poses: Sequence[bool] | None = None
+) -> list[dict[str, Any]]:
     """``len(seeds)`` episodes in lockstep, episode ``i`` on ``envs[i]`` from ``reset(seed=seeds[i])``.
 
     Every step the policy acts once for all live episodes (a finished one drops out of the
@@ -122,12 +158,17 @@ def run_episode_group(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[
     obs = np.stack([o for o, _ in first])
     policy.reset(seeds=list(seeds), infos=infos)
     recs = [EpisodeRecorder(s, info) for s, info in zip(seeds, infos, strict=True)]
+    poses = list(record_poses) if record_poses is not None else [False] * len(seeds)
+    for i in np.flatnonzero(poses):
+        recs[i].pose(envs[i])
     live = np.ones(len(seeds), dtype=bool)
     while live.any():
         actions = policy.act(obs, live)
-        for i in np.flatnonzero(live):
+        for row, i in enumerate(np.flatnonzero(live)):  # the trace's rows are the live episodes
             o, reward, terminated, truncated, step_info = envs[i].step(actions[i])
             recs[i].add(reward, step_info)
+            if poses[i]:
+                recs[i].pose(envs[i], _shielded(policy, row))
             obs[i] = o
             if terminated or truncated:
                 live[i] = False

@@ -34,6 +34,7 @@ class EpisodeTask:
     env_config: dict[str, Any]
     seed: int
     index: int
+    record_poses: bool = False  # the record carries every vehicle's pose per step (--record-trajectories)
 
 
 class EpisodeWorker:
@@ -58,7 +59,7 @@ class EpisodeWorker:
             cfg = CMDPConfig.from_dict(task.env_config)
             self._envs[key] = HighwayCMDPEnv(cfg)
             self._policies[key] = self.policy_spec.build(cfg)
-        record = run_episode(self._envs[key], self._policies[key], task.seed)
+        record = run_episode(self._envs[key], self._policies[key], task.seed, record_poses=task.record_poses)
         return self._label(record, task)
 
     def run_group(self, tasks: Sequence[EpisodeTask]) -> list[dict[str, Any]]:
@@ -79,7 +80,9 @@ class EpisodeWorker:
             if policy is None:
                 raise ValueError(f"policy {self.policy_spec.label} has no batched form")
             self._policies[gkey] = policy
-        records = run_episode_group(envs, self._policies[gkey], [t.seed for t in tasks])
+        records = run_episode_group(
+            envs, self._policies[gkey], [t.seed for t in tasks], [t.record_poses for t in tasks]
+        )
         return [self._label(r, t) for r, t in zip(records, tasks, strict=True)]
 
     def _label(self, record: dict[str, Any], task: EpisodeTask) -> dict[str, Any]:
@@ -95,13 +98,18 @@ class EpisodeWorker:
         return record
 
 
-def make_tasks(configs: Sequence[CMDPConfig], episodes: int, seed_bank: int) -> list[EpisodeTask]:
-    """Episodes ``0..episodes-1`` of every config, on the same evaluation seeds."""
+def make_tasks(
+    configs: Sequence[CMDPConfig], episodes: int, seed_bank: int, record_first: int = 0
+) -> list[EpisodeTask]:
+    """Episodes ``0..episodes-1`` of every config, on the same evaluation seeds; the first
+    ``record_first`` of each config record every vehicle's pose per step."""
     seeds = eval_seeds(episodes, seed_bank)
     tasks = []
     for i, seed in enumerate(seeds):  # interleave densities so partial progress covers all
         for cfg in configs:
-            tasks.append(EpisodeTask(env_config=cfg.to_dict(), seed=seed, index=i))
+            tasks.append(
+                EpisodeTask(env_config=cfg.to_dict(), seed=seed, index=i, record_poses=i < record_first)
+            )
     return tasks
 
 

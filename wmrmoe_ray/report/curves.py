@@ -48,6 +48,9 @@ def _read_parquet(path: Path) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
 
 
+read_results = _read_parquet  # a run's results.parquet as columns (the report page reads it too)
+
+
 def learning_curve(cols: dict[str, np.ndarray], bin_steps: int) -> list[dict[str, float]]:
     """Episode-weighted means of SR / AER / AEC per bin of ``bin_steps`` env steps."""
     if bin_steps < 1:
