@@ -61,6 +61,14 @@ def runner_pids(train_out: Path) -> dict[str, int]:
     return {f"runner{r['worker_index']}": int(r["pid"]) for r in entries[-1]["env_runners"]}
 
 
+def _slope(t: list[float], v: list[float]) -> float:
+    """Least-squares slope of ``v`` against ``t`` (per second)."""
+    n = len(t)
+    mt, mv = sum(t) / n, sum(v) / n
+    den = sum((x - mt) ** 2 for x in t)
+    return sum((x - mt) * (y - mv) for x, y in zip(t, v, strict=True)) / den if den > 0 else 0.0
+
+
 def growth(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, dict[str, float]]:
     """Per process name: RSS at the first sample at or after ``warmup_s`` and at its last sample,
     and the growth between them in percent (pure; samples as written to ``soak.jsonl``)."""
@@ -79,6 +87,7 @@ def growth(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, dict[str
             "rss_end_mb": round(v1, 1),
             "rss_max_mb": round(max(v for _, v in after), 1),
             "growth_pct": round(100.0 * (v1 - v0) / v0, 2),
+            "slope_mb_per_h": round(_slope([t for t, _ in after], [v for _, v in after]) * 3600.0, 2),
         }
     return out
 
@@ -112,7 +121,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--max-growth-pct", type=float, default=5.0, help="pass if every process grew less")
     p.add_argument("--out", required=True, help="output directory (training goes to OUT/train)")
+    p.add_argument("--analyse", action="store_true", help="only recompute soak.json from OUT/soak.jsonl")
     args = p.parse_args(argv)
+    if args.analyse:
+        path = Path(args.out) / "soak.jsonl"
+        if not path.exists():
+            p.error(f"--analyse: {path} does not exist")
+        samples = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        before = (
+            json.loads((Path(args.out) / "soak.json").read_text())
+            if (Path(args.out) / "soak.json").exists()
+            else {}
+        )
+        return report(
+            Path(args.out), samples, args.warmup_min, args.max_growth_pct, before.get("command", []),
+            before.get("train_exit_code"), None, before.get("minutes", args.minutes),
+        )  # fmt: skip
     if sys.platform != "linux":
         p.error("the soak reads /proc and runs on Linux only")
     if args.minutes <= args.warmup_min:
@@ -173,19 +197,50 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rc = stopped_early
     log.close()
-    result = growth(samples, 60.0 * args.warmup_min)
+    return report(out, samples, args.warmup_min, args.max_growth_pct, cmd, rc, stopped_early, args.minutes)
+
+
+def _planner_start_s(train_out: Path) -> float | None:
+    """The run's wall second when the planner first acted (``planned_frac > 0``), or None."""
+    try:
+        import pyarrow.parquet as pq
+
+        t = pq.read_table(train_out / "results.parquet", columns=["wall_s", "planned_frac"]).to_pydict()
+    except Exception:  # not there yet, or an older file without the column
+        return None
+    return next((w for w, f in zip(t["wall_s"], t["planned_frac"], strict=True) if f and f > 0), None)
+
+
+def report(
+    out: Path,
+    samples: list[dict[str, Any]],
+    warmup_min: float,
+    max_growth_pct: float,
+    cmd: list[str],
+    rc: int | None,
+    stopped_early: int | None,
+    minutes: float,
+) -> int:
+    """Write ``soak.json`` from the samples and print the figures; 0 when every process grew less
+    than ``max_growth_pct`` after the warmup."""
+    result = growth(samples, 60.0 * warmup_min)
+    train_out = out / "train"
     replay = _replay_mb(train_out)
+    planner_s = _planner_start_s(train_out)
     summary: dict[str, Any] = {
         "command": cmd,
-        "minutes": args.minutes,
-        "interval_s": args.interval_s,
-        "warmup_min": args.warmup_min,
-        "max_growth_pct": args.max_growth_pct,
+        "minutes": minutes,
+        "warmup_min": warmup_min,
+        "max_growth_pct": max_growth_pct,
         "train_exit_code": rc,
         "stopped_early": stopped_early is not None,
+        "samples": len(samples),
         "processes": result,
+        "planner_start_s": planner_s,
         "cpu_count": os.cpu_count(),
     }
+    if planner_s is not None:  # the same figure from the planner's start on (runners allocate then)
+        summary["processes_after_planner_start"] = growth(samples, planner_s + 60.0 * warmup_min)
     if replay and "driver" in result:
         walls = sorted(replay)
         d = result["driver"]
@@ -199,28 +254,29 @@ def main(argv: list[str] | None = None) -> int:
     summary["passed"] = (
         bool(result)
         and stopped_early is None
-        and all(r["growth_pct"] < args.max_growth_pct for r in result.values())
+        and all(r["growth_pct"] < max_growth_pct for r in result.values())
     )
     (out / "soak.json").write_text(json.dumps(summary, indent=2) + "\n")
-    for name, r in result.items():
-        print(
-            f"{name}: {r['rss_start_mb']:.0f} MiB at {r['t_start_s'] / 60:.1f} min -> "
-            f"{r['rss_end_mb']:.0f} MiB at {r['t_end_s'] / 60:.1f} min "
-            f"({r['growth_pct']:+.2f} %, max {r['rss_max_mb']:.0f})"
-        )
+    for label, figures in (
+        ("", result),
+        (" (after the planner's start)", summary.get("processes_after_planner_start", {})),
+    ):
+        for name, r in figures.items():
+            print(
+                f"{name}{label}: {r['rss_start_mb']:.0f} MiB at {r['t_start_s'] / 60:.1f} min -> "
+                f"{r['rss_end_mb']:.0f} MiB at {r['t_end_s'] / 60:.1f} min "
+                f"({r['growth_pct']:+.2f} %, max {r['rss_max_mb']:.0f}, "
+                f"slope {r['slope_mb_per_h']:+.1f} MiB/h)"
+            )
     if "driver_growth_less_replay_pct" in summary:
         print(f"driver growth less the replay's: {summary['driver_growth_less_replay_pct']:+.2f} %")
     if stopped_early is not None:
         print(
-            f"soak: training ended by itself (exit {stopped_early}) before {args.minutes} min; "
-            f"see {out}/train.log"
+            f"soak: training ended by itself (exit {stopped_early}) before {minutes} min; see {out}/train.log"
         )
         return 1
     verdict = "passed" if summary["passed"] else "FAILED"
-    print(
-        f"soak {verdict} (every process under {args.max_growth_pct} % after {args.warmup_min} min); "
-        f"{out}/soak.json"
-    )
+    print(f"soak {verdict} (every process under {max_growth_pct} % after {warmup_min} min); {out}/soak.json")
     return 0 if summary["passed"] else 1
 
 

@@ -99,7 +99,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0,
         metavar="N",
         help="store every vehicle's pose per step for the first N episodes of each density in "
-        "trajectories.parquet (about 0.1 MB per 200-step episode; `wmrmoe report replay` animates them) (default: 0)",
+        "trajectories.parquet (about 0.1 MB per 200-step episode; `wmrmoe report replay` animates them) "
+        "(default: 0)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
