@@ -592,7 +592,10 @@ def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray
             return total, metrics, posts
 
         mod.world_model.loss = loss
-        first = algo.train()
+        for _ in range(5):  # until an episode has ended (the replay takes finished episodes) and updates ran
+            first = algo.train()
+            if first["wmrmoe/learner_updates"] > 0:
+                break
         assert first["wmrmoe/learner_updates"] > 0
         assert first["learners"]["default_policy"]["learner/skipped_updates"] == 0
         calls["nan_from"] = calls["n"] + 1  # every later update's world-model loss is NaN
