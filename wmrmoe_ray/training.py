@@ -25,9 +25,9 @@ from typing import Any
 
 from wmrmoe_ray.cli.common import (
     UsageError,
+    add_assignments,
     load_config_file,
     parse_assignments,
-    refuse_renamed,
     versions,
 )
 from wmrmoe_ray.core.strict_config import deep_merge
@@ -116,14 +116,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "that carry it; cluster.yaml's cpu_rollout nodes do)",
     )
     p.add_argument("--method-config", default=None, help="YAML file of method overrides")
-    p.add_argument(
+    add_assignments(
+        p,
         "--method-set",
         dest="method_set",
-        action="append",
-        metavar="KEY=VALUE",
         help="method override, e.g. --method-set planner.horizon=15 (repeatable)",
+        what="method overrides KEY=VALUE",
     )
-    refuse_renamed(p, "--set", "--method-set", "method overrides KEY=VALUE")
     p.add_argument(
         "--env-set",
         action="append",

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
+from wmrmoe_ray.cli.common import UsageError, add_assignments, parse_assignments
 from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
 from wmrmoe_ray.core.imagination import packed
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
@@ -227,14 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also time the reference kernel's decisions, alternating, and print the speedup",
     )
-    p.add_argument(
+    add_assignments(
+        p,
         "--method-set",
         dest="overrides",
-        action="append",
-        metavar="KEY=VALUE",
         help="method override, e.g. --method-set planner.candidates=128 (repeatable)",
+        what="method overrides KEY=VALUE",
     )
-    refuse_renamed(p, "--set", "--method-set", "method overrides KEY=VALUE")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 

@@ -190,7 +190,6 @@ def predict(
         "runners": n,
         "steps_per_s": bounds[limit],
         "bound": limit,
-        "learner_share": (bounds[limit] * p["k"] / u),  # fraction of the driver's time learning
     }
 
 

@@ -48,6 +48,15 @@ def refuse_renamed(parser: argparse.ArgumentParser | Any, old: str, new: str, wh
     )
 
 
+def add_assignments(
+    parser: argparse.ArgumentParser | Any, flag: str, *, dest: str, help: str, what: str, old: str = "--set"
+) -> None:
+    """A repeatable ``flag KEY=VALUE`` option (read with :func:`parse_assignments`), with ``old``
+    refused as its former spelling (:func:`refuse_renamed`)."""
+    parser.add_argument(flag, dest=dest, action="append", metavar="KEY=VALUE", help=help)
+    refuse_renamed(parser, old, flag, what)
+
+
 def parse_assignments(
     items: Sequence[str] | None, what: str, example: str = "vehicles_count=20"
 ) -> dict[str, Any]:

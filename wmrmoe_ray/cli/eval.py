@@ -13,6 +13,7 @@ from typing import Any
 
 from wmrmoe_ray.cli.common import (
     UsageError,
+    add_assignments,
     load_config_file,
     parse_assignments,
     refuse_renamed,
@@ -63,14 +64,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     refuse_renamed(p, "--seed", "--seed-bank", "the evaluation seed bank N")
     p.add_argument("--config", default=None, help="YAML file of env config keys")
-    p.add_argument(
+    add_assignments(
+        p,
         "--env-set",
         dest="env_set",
-        action="append",
-        metavar="KEY=VALUE",
         help="env config override, repeatable (e.g. --env-set vehicles_count=20)",
+        what="env config overrides KEY=VALUE",
     )
-    refuse_renamed(p, "--set", "--env-set", "env config overrides KEY=VALUE")
     p.add_argument(
         "--policy-option",
         action="append",

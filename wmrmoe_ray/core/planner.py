@@ -701,17 +701,17 @@ def _final_means(gmm: GMM, mem_gmm: GMM, memory: PlannerMemory | None, cfg: Plan
     return gmm
 
 
-def _choose(pool: _Pool, means: _Pool, gmm: GMM, cfg: PlannerConfig) -> torch.Tensor:
-    """Receding horizon: the index (B,) into ``pool`` + ``means`` of the executed plan: the best
-    feasible (lowest-cost fallback), CEM's final mean (``plain_cem``) or the heaviest component's
-    mean (``execute = top_component``)."""
-    n_pool = pool.x.shape[1]
-    best = _best_index(torch.cat([pool.r, means.r], 1), torch.cat([pool.c, means.c], 1), cfg.cost_budget)
-    if cfg.plain_cem:
-        return torch.full_like(best, n_pool)  # CEM executes its final mean, evaluated or not
+def _choose(
+    cand_r: torch.Tensor, cand_c: torch.Tensor, n_pool: int, gmm: GMM, cfg: PlannerConfig
+) -> torch.Tensor:
+    """Receding horizon: the index (B,) into the candidates (the pool, then the GMM's means from
+    ``n_pool`` on) of the executed plan: the best feasible (lowest-cost fallback), CEM's final mean
+    (``plain_cem``) or the heaviest component's mean (``execute = top_component``)."""
+    if cfg.plain_cem:  # CEM executes its final mean, evaluated or not
+        return torch.full((cand_r.shape[0],), n_pool, dtype=torch.long, device=cand_r.device)
     if cfg.execute == "top_component":
         return n_pool + gmm.weights.argmax(-1)
-    return best
+    return _best_index(cand_r, cand_c, cfg.cost_budget)
 
 
 @torch.no_grad()
@@ -790,13 +790,11 @@ def plan(
     gmm = _final_means(gmm, mem_gmm, memory, cfg)
     mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
     _, mean_r, mean_c = roll(mean_x.reshape(B, M, H, A))
-    chosen = _choose(pool, _Pool(mean_x, mean_r, mean_c, labels[:, :M]), gmm, cfg)
+    cand_r, cand_c = torch.cat([pool.r, mean_r], 1), torch.cat([pool.c, mean_c], 1)
+    chosen = _choose(cand_r, cand_c, pool.x.shape[1], gmm, cfg)
     rows = torch.arange(B, device=dev)
     plan_seq = torch.cat([pool.x, mean_x], 1)[rows, chosen].reshape(B, H, A)
-    plan_r, plan_c = (
-        torch.cat([pool.r, mean_r], 1)[rows, chosen],
-        torch.cat([pool.c, mean_c], 1)[rows, chosen],
-    )
+    plan_r, plan_c = cand_r[rows, chosen], cand_c[rows, chosen]
     uncertainty = entropy_kl(gmm)
     j_first = first_ret - lagrange_lambda * first_cost
     advantage = (plan_r - lagrange_lambda * plan_c) - j_first.mean(-1)

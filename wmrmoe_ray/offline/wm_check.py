@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
+from wmrmoe_ray.cli.common import UsageError, add_assignments, parse_assignments
 
 TARGETS = {"spearman": 0.7, "auroc": 0.9}
 MIN_TRAIN_STEPS = 20_000
@@ -117,15 +117,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="world_model.pt of an earlier run: evaluate it, no training (needs --data)",
     )
-    p.add_argument(
+    add_assignments(
+        p,
         "--method-set",
         dest="method_set",
-        action="append",
-        metavar="KEY=VALUE",
         help="world-model config override, a key of the method's world_model section without the "
         "prefix (e.g. --method-set deter=64; repeatable)",
+        what="world-model config overrides KEY=VALUE",
     )
-    refuse_renamed(p, "--set", "--method-set", "world-model config overrides KEY=VALUE")
     p.add_argument(
         "--collect-set",
         action="append",

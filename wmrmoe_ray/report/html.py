@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import html
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.report.summary import DENSITY_ORDER
-from wmrmoe_ray.report.table import row_label
+from wmrmoe_ray.report.summary import density_cells
+from wmrmoe_ray.report.table import read_result, row_label
 
 STYLE = (
     "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
@@ -39,19 +38,12 @@ class HtmlError(ValueError):
 
 
 def _density_table(evals: list[tuple[str, dict[str, Any]]]) -> str:
-    levels: list[str] = []
-    for _, summary in evals:
-        levels += [lv for lv in summary if lv not in levels]
-    levels.sort(key=lambda lv: (DENSITY_ORDER.get(lv, 9), lv))
+    levels, cells = density_cells(evals, ordered=True)
     head = "".join(f"<th>{html.escape(lv)} {m}</th>" for lv in levels for m in ("SR (%)", "AER", "AEC"))
-    rows = []
-    for name, summary in evals:
-        cells = []
-        for lv in levels:
-            for m in ("SR", "AER", "AEC"):
-                s = summary.get(lv)
-                cells.append(f"<td>{s[m]['mean']:.1f} ± {s[m]['std']:.1f}</td>" if s else "<td>-</td>")
-        rows.append(f"<tr><td>{html.escape(name)}</td>{''.join(cells)}</tr>")
+    rows = [
+        f"<tr><td>{html.escape(name)}</td>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>"
+        for name, row in cells
+    ]
     return f"<table><tr><th>policy</th>{head}</tr>{''.join(rows)}</table>"
 
 
@@ -67,10 +59,8 @@ def build(inputs: Sequence[Path], out: Path, bin_steps: int = 5000) -> dict[str,
     for i, d in enumerate(Path(p) for p in inputs):
         shown = False
         if (d / "summary.json").exists() and (d / "run.json").exists():
-            run = json.loads((d / "run.json").read_text())
-            if (d / "result.json").exists():
-                run["result"] = json.loads((d / "result.json").read_text())
-            evals.append((row_label(run), json.loads((d / "summary.json").read_text())))
+            summary, run = read_result(d)
+            evals.append((row_label(run), summary))
             held["evaluations"].append(str(d))
             shown = True
             if (d / "trajectories.parquet").exists():
@@ -124,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
         held = build([Path(d) for d in a.dirs], Path(a.out), a.bin_steps)
-    except (HtmlError, ValueError) as exc:
+    except ValueError as exc:  # HtmlError, and the readers' errors (all ValueErrors)
         print(f"wmrmoe report html: error: {exc}", file=sys.stderr)
         return 2
     print(

@@ -3,7 +3,7 @@
 Renders one episode that ``wmrmoe eval --record-trajectories N`` recorded as an animated
 bird's-eye GIF from the saved poses alone (no Ray, no simulator): the road's lanes, every vehicle
 (grey; the ego blue, orange on steps where a safety layer's shield chose the action), the ego's
-executed path so far, and the time and speed-free frame counter. One frame per recorded pose: the
+executed path so far, the time and the frame counter. One frame per recorded pose: the
 reset and every step (10 Hz), so a 200-step episode has 201 frames.
 """
 

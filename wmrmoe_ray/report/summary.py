@@ -53,21 +53,34 @@ def summarise(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def paper_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
-    """The paper's Table (density comparison) layout: one row per ``(algorithm, summary)``; a
-    density that an algorithm was not evaluated at shows ``-``."""
+def density_cells(
+    rows: Sequence[tuple[str, Mapping[str, Any]]], ordered: bool = False
+) -> tuple[list[str], list[tuple[str, list[str]]]]:
+    """The densities of ``rows`` (first-seen order, or low / medium / high with ``ordered``) and, per
+    ``(name, summary)``, its SR, AER, AEC cells as ``mean ± std`` per density (``-`` where absent)."""
     levels: list[str] = []
     for _, summary in rows:
         levels += [lv for lv in summary if lv not in levels]
-    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
-    lines = [head, "|---|" + "---|" * (3 * len(levels))]
+    if ordered:
+        levels.sort(key=lambda lv: (DENSITY_ORDER.get(lv, 9), lv))
+    out = []
     for name, summary in rows:
         cells = []
         for lv in levels:
             for m in ("SR", "AER", "AEC"):
                 s = summary.get(lv)
                 cells.append(f"{s[m]['mean']:.1f} ± {s[m]['std']:.1f}" if s is not None else "-")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        out.append((name, cells))
+    return levels, out
+
+
+def paper_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+    """The paper's Table (density comparison) layout: one row per ``(algorithm, summary)``; a
+    density that an algorithm was not evaluated at shows ``-``."""
+    levels, cells = density_cells(rows)
+    head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
+    lines = [head, "|---|" + "---|" * (3 * len(levels))]
+    lines += [f"| {name} | " + " | ".join(row) + " |" for name, row in cells]
     return "\n".join(lines)
 
 

@@ -23,7 +23,8 @@ class TableError(ValueError):
     """A result directory that cannot be read; the message names it."""
 
 
-def _read(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+def read_result(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(summary, run)`` of an evaluation directory; ``run["result"]`` holds its ``result.json``."""
     try:
         summary = json.loads((path / "summary.json").read_text())
         run = json.loads((path / "run.json").read_text())
@@ -48,7 +49,7 @@ def results_table(dirs: Sequence[Path]) -> str:
     """The paper's density table (SR, AER, AEC as mean ± std per density) of ``dirs``, in order."""
     rows = []
     for d in dirs:
-        summary, run = _read(Path(d))
+        summary, run = read_result(Path(d))
         rows.append((row_label(run), summary))
     return paper_table(rows) + "\n"
 

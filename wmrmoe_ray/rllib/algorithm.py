@@ -357,7 +357,6 @@ class WMRMoE(Algorithm):
                 "wmrmoe/learn_s": learn_s,
                 "wmrmoe/ingest_s": ingest_s,
                 "wmrmoe/sync_s": sync_s,
-                "wmrmoe/new_env_steps": new_steps,
                 "wmrmoe/iter_s": wall,
                 "wmrmoe/sampling_utilisation": self._busy["sample_s"] / max(self._busy["wall_s"], 1e-9),
                 "wmrmoe/learning_utilisation": self._busy["learn_s"] / max(self._busy["wall_s"], 1e-9),

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.cli.common import UsageError, parse_assignments, refuse_renamed
+from wmrmoe_ray.cli.common import UsageError, add_assignments, parse_assignments
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -33,14 +33,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "machine, refused on a cluster of several nodes (README 'On a cluster')",
     )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evaluation workers")
-    p.add_argument(
+    add_assignments(
+        p,
         "--spec-set",
         dest="spec_set",
-        action="append",
-        metavar="KEY=VALUE",
         help="sweep-file override, e.g. --spec-set runners.num_env_runners=4 (repeatable)",
+        what="sweep-file overrides KEY=VALUE",
     )
-    refuse_renamed(p, "--set", "--spec-set", "sweep-file overrides KEY=VALUE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_tune)
 
