@@ -95,6 +95,37 @@ def test_the_dual_step_can_read_the_cost_critic_on_the_episodes_first_states(ray
     assert learner["critic/cost_value_episode_start"] != pytest.approx(learner["critic/cost_value_start"])
 
 
+def test_env_runners_warm_the_planner_when_their_env_is_created(trained):
+    algo, _ = trained
+    warm = algo.env_runner_group.foreach_env_runner(lambda r: r.module.warm_seconds, local_env_runner=False)
+    assert warm and all(w > 0 for w in warm), warm
+
+
+def test_warming_the_planner_changes_no_later_action():
+    """The warm-up plans on its own generator: the module's random stream and actions are as
+    without it."""
+    from ray.rllib.core.columns import Columns
+
+    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+    from wmrmoe_ray.rllib.module import WMRMoERLModule
+
+    def actions(warm):
+        torch.manual_seed(0)  # the same initial weights
+        m = WMRMoERLModule(model_config={"method": MethodConfig.from_preset("debug").to_dict()})
+        m.set_seed(7)
+        if warm:
+            m.warm_planner(3, DEFAULT_LAYOUT.obs_dim)
+        state = {k: torch.as_tensor(np.stack([v] * 3)) for k, v in m.get_initial_state().items()}
+        obs = torch.linspace(-1, 1, 3 * DEFAULT_LAYOUT.obs_dim).reshape(3, -1)
+        batch = {Columns.OBS: obs, Columns.STATE_IN: state, "is_first": torch.ones(3)}
+        out = m._act(batch, mode="plan", noise=0.0)
+        return out[Columns.ACTIONS], m.generator_state(), m.act_calls
+
+    (a0, g0, c0), (a1, g1, c1) = actions(False), actions(True)
+    assert torch.equal(a0, a1) and torch.equal(g0, g1) and c0 == c1 == 1
+
+
 def test_runner_weights_and_lambda_equal_the_learners(trained):
     algo, _ = trained
     learner_state = learner_module(algo).get_state()

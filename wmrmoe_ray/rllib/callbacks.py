@@ -17,11 +17,19 @@ WINDOW = 100  # episodes in the running means
 
 
 class WMRMoECallbacks(RLlibCallback):
-    def on_environment_created(self, *, env_runner: Any, env: Any = None, **kwargs: Any) -> None:
+    def on_episode_start(self, *, env_runner: Any = None, env: Any = None, **kwargs: Any) -> None:
+        """Once per env runner module, before its first action: seed the planner's generator with
+        the runner's index and warm the planner for the runner's envs. (RLlib creates the env
+        before the module, so ``on_environment_created`` would find no module.)"""
         module = getattr(env_runner, "module", None)
-        if module is not None and hasattr(module, "set_seed"):
-            seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0))
-            module.set_seed(seed)
+        if module is None or not hasattr(module, "set_seed") or getattr(module, "runner_ready", False):
+            return
+        module.runner_ready = True
+        seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0))
+        module.set_seed(seed)
+        space = getattr(env, "single_observation_space", None) or getattr(env, "observation_space", None)
+        if space is not None and space.shape:
+            module.warm_planner(int(getattr(env_runner, "num_envs", 1) or 1), int(space.shape[-1]))
 
     def on_episode_step(self, *, episode: Any, **kwargs: Any) -> None:
         data = episode.custom_data

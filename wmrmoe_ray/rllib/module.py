@@ -41,6 +41,7 @@ class WMRMoERLModule(TorchRLModule):
         self.act_seconds = 0.0  # time spent in Agent.step (the planner's share of sampling)
         self.act_calls = 0
         self.force_mode: str | None = None  # benchmarks: act in this mode whatever the step count
+        self.warm_seconds = 0.0  # time of warm_planner (the env runner calls it when its env exists)
 
     # -- RLlib API -----------------------------------------------------------------------
     def get_initial_state(self) -> dict[str, np.ndarray]:
@@ -56,6 +57,25 @@ class WMRMoERLModule(TorchRLModule):
 
     def generator_state(self) -> torch.Tensor:
         return self._generator.get_state()
+
+    def warm_planner(self, batch: int, obs_dim: int) -> float:
+        """Plan once on zero observations for ``batch`` envs and discard the result: the planner's
+        buffers and the allocator's arenas then exist before the first real decision (no latency
+        spike at the planner's start, no memory step late in a run). Uses its own generator, so the
+        planner's random stream, the agent state and the counters are untouched. Returns seconds."""
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            state = self.agent.initial_state(batch)
+            self.agent.step(
+                state,
+                torch.zeros(batch, obs_dim),
+                torch.ones(batch),
+                lagrange_lambda=float(self.lagrange_lambda),
+                generator=torch.Generator().manual_seed(0),
+                mode="plan",
+            )
+        self.warm_seconds = time.perf_counter() - t0
+        return self.warm_seconds
 
     def _forward_inference(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         return self._act(batch, mode="plan", noise=0.0)
