@@ -64,6 +64,8 @@ def test_a_group_of_one_is_the_single_checkpoint_policy(checkpoint):
     (b,) = run_episode_group([HighwayCMDPEnv(cfg)], CheckpointBatchPolicy(checkpoint, cfg, {}), [7])
     assert without_wall(a) == without_wall(b)
     assert sum(a[f"policy_w_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
+    # each expert's share of the final elites (the router's target): shares of one set of elites
+    assert sum(a[f"policy_elite_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
 
 
 def test_checkpoint_groups_are_repeatable_and_finished_episodes_leave_the_batch(checkpoint):

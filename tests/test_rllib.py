@@ -64,6 +64,10 @@ def test_compiles_and_reports_namespaced_metrics(trained):
         assert any(k.startswith(prefix) for k in learner), f"no {prefix} metrics: {sorted(learner)}"
     runners = last["env_runners"]
     assert any(k.startswith("env/") for k in runners) and any(k.startswith("planner/") for k in runners)
+    # the router weights and each expert's share of the final elites they are distilled toward
+    for kind in ("w", "elite"):
+        shares = [runners[f"planner/{kind}_{e}"] for e in ("rl", "memory", "rule")]
+        assert sum(shares) == pytest.approx(1.0, abs=1e-4), (kind, shares)
     assert last["wmrmoe/learner_updates"] > 0 and last["wmrmoe/env_steps"] == 40
     assert np.isfinite(learner["wm/loss"])
     # sequential sampling: the runners sample only while the driver waits, so their fraction is at

@@ -60,9 +60,13 @@ def build_agent(
     return Agent(parts, cfg), cfg, lam
 
 
-# per-episode means reported as policy_<name>: the router weights, then these trace columns
+# per-episode means reported as policy_<name>
 _TRACE_STATS = ("uncertainty", "feasible_frac", "shielded")
-_STAT_NAMES = tuple(f"w_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
+# the router weights, then each expert's share of the final elites (the router's distillation
+# target y_raw), then these trace columns
+_STAT_NAMES = (
+    tuple(f"w_{e}" for e in EXPERT_NAMES) + tuple(f"elite_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
+)
 
 
 class CheckpointBatchPolicy:
@@ -125,7 +129,7 @@ class CheckpointBatchPolicy:
         self._first[idx] = False
         self.last_trace = trace
         columns = [trace[name][:, None] for name in _TRACE_STATS]
-        step = torch.cat([trace["router_weights"], *columns], dim=1).double()
+        step = torch.cat([trace["router_weights"], trace["elite_share"], *columns], dim=1).double()
         self._sums[idx] += step
         self._n[idx] += 1.0
         out = np.zeros((k, action.shape[1]), dtype=np.float64)

@@ -48,6 +48,8 @@ class WMRMoECallbacks(RLlibCallback):
             w = np.asarray(episode.get_extra_model_outputs("trace_router_weights", -1), dtype=float)
             data["planned"] = data.get("planned", 0) + 1
             data["w"] = (np.asarray(data.get("w", np.zeros(len(w)))) + w).tolist()
+            share = np.asarray(episode.get_extra_model_outputs("trace_elite_share", -1), dtype=float)
+            data["elite"] = (np.asarray(data.get("elite", np.zeros(len(share)))) + share).tolist()
             for key in ("uncertainty", "feasible_frac", "fallback", "shielded"):
                 data[key] = data.get(key, 0.0) + float(episode.get_extra_model_outputs(f"trace_{key}", -1))
 
@@ -70,6 +72,10 @@ class WMRMoECallbacks(RLlibCallback):
             w = np.asarray(data["w"]) / planned
             for k, name in enumerate(EXPERT_NAMES):
                 values[f"planner/w_{name}"] = float(w[k])
+            if "elite" in data:
+                share = np.asarray(data["elite"]) / planned
+                for k, name in enumerate(EXPERT_NAMES):
+                    values[f"planner/elite_{name}"] = float(share[k])
             values["planner/uncertainty"] = data["uncertainty"] / planned
             values["planner/feasible_frac"] = data["feasible_frac"] / planned
             values["planner/fallback"] = data["fallback"] / planned
