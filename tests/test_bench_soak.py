@@ -48,3 +48,38 @@ def test_bad_arguments_are_refused_before_training_starts(tmp_path, capsys):
         soak.main(["--out", str(tmp_path / "s")])
     assert "exists" in capsys.readouterr().err
     assert not (tmp_path / "s" / "soak.jsonl").exists()
+
+
+def test_a_terminated_soak_stops_its_training_child_and_reports(tmp_path, monkeypatch):
+    """SIGTERM to the soak (e.g. `kill`, a job's stop) is forwarded to training, which then saves
+    its checkpoint; the soak writes what it sampled instead of leaving training running."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    mark = tmp_path / "child_got_sigterm"
+    child_code = (
+        "import signal, sys, time, pathlib\n"
+        f"signal.signal(signal.SIGTERM, lambda *a: (pathlib.Path({str(mark)!r}).write_text('1'), sys.exit(0)))\n"
+        "time.sleep(120)\n"
+    )
+    real_popen = subprocess.Popen
+    children = []
+
+    def fake_popen(cmd, **kwargs):
+        children.append(real_popen([sys.executable, "-c", child_code], **kwargs))
+        return children[-1]
+
+    monkeypatch.setattr(soak.subprocess, "Popen", fake_popen)
+    before = signal.getsignal(signal.SIGTERM)
+    timer = threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        soak.main(["--minutes", "30", "--interval-s", "60", "--out", str(tmp_path / "s")])
+    finally:
+        timer.cancel()
+    assert children and children[0].poll() is not None  # training is not left running
+    assert mark.exists()  # and it was asked to stop with SIGTERM (its checkpoint path)
+    assert (tmp_path / "s" / "soak.json").exists()
+    assert signal.getsignal(signal.SIGTERM) is before  # the soak's handler is removed again

@@ -119,7 +119,7 @@ def test_warming_the_planner_changes_no_later_action():
         m = WMRMoERLModule(model_config={"method": MethodConfig.from_preset("debug").to_dict()})
         m.set_seed(7)
         if warm:
-            m.warm_planner(3, DEFAULT_LAYOUT.obs_dim)
+            m.warm_planner(torch.zeros(3, DEFAULT_LAYOUT.obs_dim))
         state = {k: torch.as_tensor(np.stack([v] * 3)) for k, v in m.get_initial_state().items()}
         obs = torch.linspace(-1, 1, 3 * DEFAULT_LAYOUT.obs_dim).reshape(3, -1)
         batch = {Columns.OBS: obs, Columns.STATE_IN: state, "is_first": torch.ones(3)}

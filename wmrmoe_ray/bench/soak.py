@@ -169,6 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     deadline = t0 + 60.0 * args.minutes
     stopped_early = None
+    interrupted: list[int] = []  # SIGTERM / SIGINT of the soak: stop training too, then report
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        interrupted.append(signum)
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     with open(out / "soak.jsonl", "a") as jl:
         while True:
             now = time.monotonic()
@@ -184,9 +190,14 @@ def main(argv: list[str] | None = None) -> int:
             jl.flush()
             shown = ", ".join(f"{n} {v:.0f}" for n, v in rss.items() if v is not None)
             print(f"soak {sample['t_s'] / 60:5.1f} min: RSS MiB {shown}", flush=True)
-            if now >= deadline:
+            if now >= deadline or interrupted:
                 break
-            time.sleep(max(0.0, min(args.interval_s, deadline - time.monotonic())))
+            wake = time.monotonic() + max(0.0, min(args.interval_s, deadline - time.monotonic()))
+            while not interrupted and time.monotonic() < wake and child.poll() is None:
+                time.sleep(min(1.0, max(0.0, wake - time.monotonic())))
+            if interrupted:
+                print(f"soak: signal {interrupted[0]}, stopping training (checkpoint saved)", flush=True)
+                break
     if stopped_early is None:
         child.send_signal(signal.SIGTERM)
         try:
@@ -196,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             rc = child.wait()
     else:
         rc = stopped_early
+    for s, handler in previous.items():
+        signal.signal(s, handler)
     log.close()
     return report(out, samples, args.warmup_min, args.max_growth_pct, cmd, rc, stopped_early, args.minutes)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
 from wmrmoe_ray.core.router import EXPERT_NAMES
@@ -17,7 +18,7 @@ WINDOW = 100  # episodes in the running means
 
 
 class WMRMoECallbacks(RLlibCallback):
-    def on_episode_start(self, *, env_runner: Any = None, env: Any = None, **kwargs: Any) -> None:
+    def on_episode_start(self, *, episode: Any, env_runner: Any = None, **kwargs: Any) -> None:
         """Once per env runner module, before its first action: seed the planner's generator with
         the runner's index and warm the planner for the runner's envs. (RLlib creates the env
         before the module, so ``on_environment_created`` would find no module.)"""
@@ -27,9 +28,9 @@ class WMRMoECallbacks(RLlibCallback):
         module.runner_ready = True
         seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0))
         module.set_seed(seed)
-        space = getattr(env, "single_observation_space", None) or getattr(env, "observation_space", None)
-        if space is not None and space.shape:
-            module.warm_planner(int(getattr(env_runner, "num_envs", 1) or 1), int(space.shape[-1]))
+        obs = np.asarray(episode.get_observations(-1), dtype=np.float32).reshape(1, -1)
+        batch = int(getattr(env_runner, "num_envs", 1) or 1)
+        module.warm_planner(torch.as_tensor(np.repeat(obs, batch, axis=0)))
 
     def on_episode_step(self, *, episode: Any, **kwargs: Any) -> None:
         data = episode.custom_data

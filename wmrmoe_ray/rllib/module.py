@@ -58,22 +58,28 @@ class WMRMoERLModule(TorchRLModule):
     def generator_state(self) -> torch.Tensor:
         return self._generator.get_state()
 
-    def warm_planner(self, batch: int, obs_dim: int) -> float:
-        """Plan once on zero observations for ``batch`` envs and discard the result: the planner's
-        buffers and the allocator's arenas then exist before the first real decision (no latency
-        spike at the planner's start, no memory step late in a run). Uses its own generator, so the
-        planner's random stream, the agent state and the counters are untouched. Returns seconds."""
+    def warm_planner(self, obs: torch.Tensor, steps: int = 2) -> float:
+        """Plan ``steps`` times from a reset on ``obs (B, D)`` (one env's first observation
+        repeated for the runner's B envs) and discard the results: the planner's buffers and the
+        allocator's arenas then exist before the first real decision (no latency spike at the
+        planner's start, no memory step late in a run). The second step carries the first's state,
+        so that the memory expert's path is warmed too. Uses its own generator, so the planner's
+        random stream, the agent state and the counters are untouched. Returns seconds."""
         t0 = time.perf_counter()
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        B = obs.shape[0]
+        generator = torch.Generator().manual_seed(0)
         with torch.no_grad():
-            state = self.agent.initial_state(batch)
-            self.agent.step(
-                state,
-                torch.zeros(batch, obs_dim),
-                torch.ones(batch),
-                lagrange_lambda=float(self.lagrange_lambda),
-                generator=torch.Generator().manual_seed(0),
-                mode="plan",
-            )
+            state = self.agent.initial_state(B)
+            for k in range(steps):
+                _, state, _ = self.agent.step(
+                    state,
+                    obs,
+                    torch.full((B,), 1.0 if k == 0 else 0.0),
+                    lagrange_lambda=float(self.lagrange_lambda),
+                    generator=generator,
+                    mode="plan",
+                )
         self.warm_seconds = time.perf_counter() - t0
         return self.warm_seconds
 
