@@ -61,7 +61,8 @@ def test_a_terminated_soak_stops_its_training_child_and_reports(tmp_path, monkey
     mark = tmp_path / "child_got_sigterm"
     child_code = (
         "import signal, sys, time, pathlib\n"
-        f"signal.signal(signal.SIGTERM, lambda *a: (pathlib.Path({str(mark)!r}).write_text('1'), sys.exit(0)))\n"
+        f"mark = pathlib.Path({str(mark)!r})\n"
+        "signal.signal(signal.SIGTERM, lambda *a: (mark.write_text('1'), sys.exit(0)))\n"
         "time.sleep(120)\n"
     )
     real_popen = subprocess.Popen

@@ -70,6 +70,31 @@ def test_curves_command_writes_its_table_and_plot(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 1000
 
 
+def test_routing_over_training_is_binned_like_the_episodes(tmp_path):
+    """The router's weights and the elite shares (episode-weighted, as SR) and lambda (the mean of
+    the bin's iterations) come out per bin, in the table and on a fourth panel."""
+    cols = results_columns()
+    cols["w_rl"] = np.array([np.nan, np.nan, np.nan, np.nan, 0.2, 0.5])
+    cols["w_memory"] = 1.0 - cols["w_rl"]
+    cols["w_rule"] = np.zeros(6)
+    cols["elite_rl"] = np.array([np.nan, np.nan, np.nan, np.nan, 0.1, 0.4])
+    cols["elite_memory"] = 1.0 - cols["elite_rl"]
+    cols["elite_rule"] = np.zeros(6)
+    cols["lambda"] = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 8.0])
+    first, second = learning_curve(cols, bin_steps=300)
+    assert math.isnan(first["w_rl"]) and first["lambda"] == pytest.approx(1.0)
+    assert second["w_rl"] == pytest.approx((0.2 * 1 + 0.5 * 2) / 3)
+    assert second["elite_rl"] == pytest.approx((0.1 * 1 + 0.4 * 2) / 3)
+    assert second["lambda"] == pytest.approx(5.0)
+    pq.write_table(pa.table(cols), tmp_path / "results.parquet")
+    assert curves_main([str(tmp_path), "--bin-steps", "300", "--plot", str(tmp_path / "c.png")]) == 0
+    text = (tmp_path / "curves.md").read_text()
+    assert (
+        "router weight rl / memory / rule" in text
+        and "| 0.40 / 0.60 / 0.00 | 0.30 / 0.70 / 0.00 | 5.0 |" in text
+    )
+
+
 def write_eval(d, policy, seed_bank=0, shift=0.0):
     d.mkdir()
     recs = [

@@ -64,9 +64,7 @@ def build_agent(
 _TRACE_STATS = ("uncertainty", "feasible_frac", "shielded")
 # the router weights, then each expert's share of the final elites (the router's distillation
 # target y_raw), then these trace columns
-_STAT_NAMES = (
-    tuple(f"w_{e}" for e in EXPERT_NAMES) + tuple(f"elite_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
-)
+_STAT_NAMES = tuple(f"w_{e}" for e in EXPERT_NAMES) + tuple(f"elite_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
 
 
 class CheckpointBatchPolicy:

@@ -30,6 +30,10 @@ from typing import Any
 import numpy as np
 
 CURVE_METRICS = ("SR", "AER", "AEC")
+# routing over training (when the run logged them): the router's weight on each expert and each
+# expert's share of the final elites it is distilled toward, means over the planned steps of the
+# bin's episodes; lambda is the mean over the bin's iterations
+ROUTING = ("w_rl", "w_memory", "w_rule", "elite_rl", "elite_memory", "elite_rule")
 
 
 class ReportError(ValueError):
@@ -76,7 +80,7 @@ def learning_curve(cols: dict[str, np.ndarray], bin_steps: int) -> list[dict[str
             "env_steps_to": float(min(edges[b + 1], float(np.nanmax(steps[sel])))),
             "episodes": float(n_ep[sel].sum()),
         }
-        for m in (*CURVE_METRICS, "planned_frac"):
+        for m in (*CURVE_METRICS, "planned_frac", *ROUTING):
             if m not in cols:
                 continue
             v = cols[m][sel].astype(float)
@@ -84,6 +88,9 @@ def learning_curve(cols: dict[str, np.ndarray], bin_steps: int) -> list[dict[str
             ok = ~np.isnan(v) & (w > 0)
             key = "planned" if m == "planned_frac" else m
             row[key] = float(np.sum(v[ok] * w[ok]) / np.sum(w[ok])) if ok.any() else math.nan
+        if "lambda" in cols:
+            lam = cols["lambda"][sel].astype(float)
+            row["lambda"] = float(np.nanmean(lam)) if np.isfinite(lam).any() else math.nan
         rows.append(row)
     return rows
 
@@ -97,6 +104,18 @@ def curve_markdown(rows: Sequence[dict[str, float]]) -> str:
     def f(x: float, nd: int = 1) -> str:
         return "-" if x is None or math.isnan(x) else f"{x:.{nd}f}"
 
+    groups = [
+        (g, f"{label} rl / memory / rule") for g, label in (("w", "router weight"), ("elite", "elite share"))
+    ]
+    groups = [(g, label) for g, label in groups if any(f"{g}_rl" in r for r in rows)]
+    has_lambda = any("lambda" in r for r in rows)
+    for _, label in groups:
+        out[0] += f" {label} |"
+        out[1] += "---|"
+    if has_lambda:
+        out[0] += " lambda |"
+        out[1] += "---|"
+
     for r in rows:
         line = (
             f"| {int(r['env_steps_from'])}-{int(r['env_steps_to'])} | {int(r['episodes'])} | "
@@ -104,6 +123,12 @@ def curve_markdown(rows: Sequence[dict[str, float]]) -> str:
         )
         if has_planned:
             line += f" {f(r.get('planned', math.nan), 2)} |"
+        for g, _ in groups:
+            line += (
+                " " + " / ".join(f(r.get(f"{g}_{e}", math.nan), 2) for e in ("rl", "memory", "rule")) + " |"
+            )
+        if has_lambda:
+            line += f" {f(r.get('lambda', math.nan), 1)} |"
         out.append(line)
     return "\n".join(out) + "\n"
 
@@ -115,8 +140,20 @@ def plot_curve(rows: Sequence[dict[str, float]], path: Path, title: str) -> None
     import matplotlib.pyplot as plt
 
     x = [0.5 * (r["env_steps_from"] + r["env_steps_to"]) for r in rows]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax, m, label in zip(axes, CURVE_METRICS, ("SR (%)", "AER", "AEC"), strict=True):
+    routing = any("w_rl" in r for r in rows)
+    fig, axes = plt.subplots(1, 4 if routing else 3, figsize=(17 if routing else 13, 3.6))
+    if routing:  # the router's weights (lines) and the elite shares they are distilled toward (dots)
+        ax = axes[3]
+        for e, colour in zip(("rl", "memory", "rule"), ("C0", "C1", "C2"), strict=True):
+            ax.plot(x, [r.get(f"w_{e}", math.nan) for r in rows], color=colour, label=f"w {e}")
+            if any(f"elite_{e}" in r for r in rows):
+                ax.plot(x, [r.get(f"elite_{e}", math.nan) for r in rows], color=colour, ls=":", marker=".")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("router weight (dotted: elite share)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    for ax, m, label in zip(axes, CURVE_METRICS, ("SR (%)", "AER", "AEC"), strict=False):
         ax.plot(x, [r[m] for r in rows], marker="o", ms=3)
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
