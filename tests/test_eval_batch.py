@@ -66,6 +66,10 @@ def test_a_group_of_one_is_the_single_checkpoint_policy(checkpoint):
     assert sum(a[f"policy_w_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
     # each expert's share of the final elites (the router's target): shares of one set of elites
     assert sum(a[f"policy_elite_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
+    # each expert's proposals: its share of the candidates, their mean R and C, the share within d_H
+    assert sum(a[f"policy_budget_{e}"] for e in ("rl", "memory", "rule")) == pytest.approx(1.0, abs=1e-5)
+    for e in ("rl", "memory", "rule"):
+        assert 0.0 <= a[f"policy_first_feasible_{e}"] <= 1.0 and a[f"policy_first_cost_{e}"] >= 0.0
 
 
 def test_checkpoint_groups_are_repeatable_and_finished_episodes_leave_the_batch(checkpoint):

@@ -27,7 +27,7 @@ import torch
 
 from wmrmoe_ray.core.config import MethodConfig, MethodParts
 from wmrmoe_ray.core.experts import PlannerMemory
-from wmrmoe_ray.core.planner import plan
+from wmrmoe_ray.core.planner import PlanTrace, plan
 from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
 from wmrmoe_ray.core.rule_expert import RuleExpert, exploring_rule_config
 from wmrmoe_ray.core.safety import RuleSafetyLayer
@@ -48,7 +48,33 @@ TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
     "fallback": (),
     "shielded": (),  # 1 where the rule safety layer's shield replaced the plan's action (layer on only)
     "plan_cost": (),
+    # each expert's first-iteration proposals (0 where it had none): its share of the N candidates,
+    # their mean R and C in the model and the share of them within d_H; why an expert earns elites
+    "budget_share": (N_EXPERTS,),
+    "expert_return": (N_EXPERTS,),
+    "expert_cost": (N_EXPERTS,),
+    "expert_feasible": (N_EXPERTS,),
 }
+
+
+def _expert_proposals(tr: PlanTrace, budget: float) -> dict[str, torch.Tensor]:
+    """Per expert, over its first-iteration candidates: ``budget_share`` (B, K), the mean R and C
+    (``expert_return``, ``expert_cost``) and the share within ``budget`` (``expert_feasible``);
+    0 for an expert with no candidate."""
+    onehot = torch.nn.functional.one_hot(tr.candidate_expert, N_EXPERTS).to(tr.candidate_return.dtype)
+    count = onehot.sum(1)  # (B, K)
+    denom = count.clamp(min=1.0)
+
+    def mean(x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bn,bnk->bk", x, onehot) / denom
+
+    feasible = (tr.candidate_cost <= budget).to(onehot.dtype)
+    return {
+        "budget_share": count / tr.candidate_expert.shape[1],
+        "expert_return": mean(tr.candidate_return),
+        "expert_cost": mean(tr.candidate_cost),
+        "expert_feasible": mean(feasible),
+    }
 
 
 class Agent:
@@ -208,6 +234,7 @@ class Agent:
             fallback=tr.fallback.float(),
             shielded=shielded,
             plan_cost=tr.plan_cost,
+            **_expert_proposals(tr, self.cfg.planner.cost_budget),
         )
         return action, memory, shield_left
 

@@ -231,6 +231,8 @@ class PlanTrace(NamedTuple):
     gmm_stds: torch.Tensor  # (B, M, H, A)
     candidate_first_actions: torch.Tensor  # (B, N, A): first iteration (the experts' proposals)
     candidate_expert: torch.Tensor  # (B, N) long: expert of each first-iteration candidate
+    candidate_return: torch.Tensor  # (B, N) R of each first-iteration candidate (in the model)
+    candidate_cost: torch.Tensor  # (B, N) C of each first-iteration candidate
     plan_return: torch.Tensor  # (B,) R of the executed plan (evaluated in the model)
     plan_cost: torch.Tensor  # (B,) C of the executed plan
     plan_feasible: torch.Tensor  # (B,) bool: plan_cost <= d_H
@@ -817,6 +819,8 @@ def plan(
         gmm_stds=gmm.variances.sqrt().reshape(B, M, H, A),
         candidate_first_actions=first_acts,
         candidate_expert=expert0,
+        candidate_return=first_ret,
+        candidate_cost=first_cost,
         plan_return=plan_r,
         plan_cost=plan_c,
         plan_feasible=plan_c <= cfg.cost_budget,

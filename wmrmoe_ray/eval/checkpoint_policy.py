@@ -65,6 +65,14 @@ _TRACE_STATS = ("uncertainty", "feasible_frac", "shielded")
 # the router weights, then each expert's share of the final elites (the router's distillation
 # target y_raw), then these trace columns
 _STAT_NAMES = tuple(f"w_{e}" for e in EXPERT_NAMES) + tuple(f"elite_{e}" for e in EXPERT_NAMES) + _TRACE_STATS
+# each expert's first-iteration proposals: per episode, the mean over the steps it had candidates
+# of their mean R, mean C and share within d_H (policy_first_return_rl, ...), and its mean share
+# of the candidates (policy_budget_rl, ...): why an expert earns elites or does not
+_PROPOSAL_STATS = (
+    ("expert_return", "first_return"),
+    ("expert_cost", "first_cost"),
+    ("expert_feasible", "first_feasible"),
+)
 
 
 class CheckpointBatchPolicy:
@@ -97,6 +105,8 @@ class CheckpointBatchPolicy:
         self._first = torch.ones(0, dtype=torch.bool)
         self._sums = torch.zeros(0, len(_STAT_NAMES), dtype=torch.float64)
         self._n = torch.zeros(0, dtype=torch.float64)
+        self._prop = torch.zeros(0, len(_PROPOSAL_STATS) + 1, len(EXPERT_NAMES), dtype=torch.float64)
+        self._prop_n = torch.zeros(0, len(EXPERT_NAMES), dtype=torch.float64)
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
         k = len(seeds)
@@ -105,6 +115,8 @@ class CheckpointBatchPolicy:
         self._first = torch.ones(k, dtype=torch.bool)
         self._sums = torch.zeros(k, len(_STAT_NAMES), dtype=torch.float64)
         self._n = torch.zeros(k, dtype=torch.float64)
+        self._prop = torch.zeros(k, len(_PROPOSAL_STATS) + 1, len(EXPERT_NAMES), dtype=torch.float64)
+        self._prop_n = torch.zeros(k, len(EXPERT_NAMES), dtype=torch.float64)
 
     def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
         k = len(self._first)
@@ -130,13 +142,26 @@ class CheckpointBatchPolicy:
         step = torch.cat([trace["router_weights"], trace["elite_share"], *columns], dim=1).double()
         self._sums[idx] += step
         self._n[idx] += 1.0
+        has = (trace["budget_share"] > 0).double()  # (k, K) steps where the expert proposed
+        props = torch.stack([trace[name].double() * has for name, _ in _PROPOSAL_STATS], 1)
+        self._prop[idx, :-1] += props
+        self._prop[idx, -1] += trace["budget_share"].double()
+        self._prop_n[idx] += has
         out = np.zeros((k, action.shape[1]), dtype=np.float64)
         out[idx.numpy()] = action.numpy().astype(np.float64)
         return out
 
     def episode_stats(self, index: int) -> dict[str, float]:
-        mean = (self._sums[index] / max(float(self._n[index]), 1.0)).tolist()
-        return dict(zip(_STAT_NAMES, mean, strict=True)) if self._n[index] > 0 else {}
+        n = float(self._n[index])
+        if n <= 0:
+            return {}
+        stats = dict(zip(_STAT_NAMES, (self._sums[index] / n).tolist(), strict=True))
+        for k, e in enumerate(EXPERT_NAMES):
+            m = float(self._prop_n[index, k])
+            for j, (_, name) in enumerate(_PROPOSAL_STATS):
+                stats[f"{name}_{e}"] = float(self._prop[index, j, k]) / m if m > 0 else float("nan")
+            stats[f"budget_{e}"] = float(self._prop[index, -1, k]) / n
+        return stats
 
 
 class CheckpointPolicy:

@@ -13,6 +13,7 @@ import torch
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
 from wmrmoe_ray.core.router import EXPERT_NAMES
+from wmrmoe_ray.rllib.memory import keep_freed_memory
 
 WINDOW = 100  # episodes in the running means
 
@@ -26,8 +27,9 @@ class WMRMoECallbacks(RLlibCallback):
         if module is None or not hasattr(module, "set_seed") or getattr(module, "runner_ready", False):
             return
         module.runner_ready = True
-        seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0))
+        seed = int(module.method_cfg.training.seed) * 1000 + int(getattr(env_runner, "worker_index", 0) or 0)
         module.set_seed(seed)
+        keep_freed_memory()  # the warm-up's working memory stays for the plans (rllib/memory.py)
         obs = np.asarray(episode.get_observations(-1), dtype=np.float32).reshape(1, -1)
         batch = int(getattr(env_runner, "num_envs", 1) or 1)
         module.warm_planner(torch.as_tensor(np.repeat(obs, batch, axis=0)))
