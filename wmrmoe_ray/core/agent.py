@@ -114,6 +114,7 @@ class Agent:
             # "explore" prefill: steps left in the current burst, its action, aggressive episode
             "burst_left": torch.zeros(batch, device=self.device),
             "burst_action": torch.zeros(batch, pc.action_dim, device=self.device),
+            "burst_random": torch.zeros(batch, device=self.device),  # 1: a fresh uniform action each step
             "aggressive": torch.zeros(batch, device=self.device),
             # steps the rule safety layer's shield stays on (safety.dwell)
             "shield_left": torch.zeros(batch, device=self.device),
@@ -174,6 +175,7 @@ class Agent:
             "prev_action": action,
             "burst_left": state["burst_left"],
             "burst_action": state["burst_action"],
+            "burst_random": state["burst_random"],
             "aggressive": state["aggressive"],
             "shield_left": shield_left,
         }
@@ -260,4 +262,10 @@ class Agent:
         new_action = torch.where(swerve[:, None], swerve_action, accel_action)
         burst_action = torch.where(start[:, None], new_action, state["burst_action"])
         burst_left = torch.where(start, length, burst_left)
-        return action, {"burst_left": burst_left, "burst_action": burst_action, "aggressive": aggressive}
+        extra = {"burst_left": burst_left, "burst_action": burst_action, "aggressive": aggressive}
+        if t.prefill_random_bursts > 0.0:  # (no draws when off: the stream stays as it was)
+            rand = torch.where(start, (u(B) < t.prefill_random_bursts).float(), state["burst_random"])
+            fresh = 2.0 * u(B, self.cfg.planner.action_dim) - 1.0
+            extra["burst_action"] = torch.where((rand > 0.5)[:, None], fresh, burst_action)
+            extra["burst_random"] = rand
+        return action, extra

@@ -56,6 +56,9 @@ class TrainingConfig:
     prefill_burst_prob: float = 0.03  # "explore": per-step probability to start a burst of one action
     prefill_burst_len: tuple[int, int] = (5, 20)  # [steps] burst length range
     prefill_burst_steer: float = 0.4  # bound of a swerving burst's steering [normalised action]
+    # "explore": share of the bursts that draw a fresh uniform action in [-1, 1]^2 every step (the
+    # whole action box, weaving and bang-bang included: what an untrained actor tries in imagination)
+    prefill_random_bursts: float = 0.0
     prefill_aggressive_prob: float = 0.5  # "explore": episodes driven by an aggressive rule expert
     prefill_aggressive_v0: float = 36.0  # [m/s] its desired speed
     prefill_aggressive_headway: float = 0.4  # [s] its time headway
@@ -85,6 +88,7 @@ class TrainingConfig:
         check_range("training.prefill_steps", self.prefill_steps, 0)
         check_range("training.prefill_noise", self.prefill_noise, 0.0, 2.0)
         check_range("training.prefill_burst_prob", self.prefill_burst_prob, 0.0, 1.0)
+        check_range("training.prefill_random_bursts", self.prefill_random_bursts, 0.0, 1.0)
         lo, hi = self.prefill_burst_len
         if not 1 <= lo <= hi:
             raise ConfigError(f"training.prefill_burst_len={[lo, hi]} must be [low >= 1, high >= low].")
