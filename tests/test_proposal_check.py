@@ -30,3 +30,16 @@ def test_the_rl_expert_alone_drives_whole_episodes(tmp_path):
     out = proposal_check.actor_alone(str(tmp_path), episodes=2, env=ENV)
     assert out["crashes"] + out["departures"] <= 2 and len(out["steps"]) == 2
     assert all(1 <= n <= 20 for n in out["steps"]) and len(out["mean_action"]) == 2
+
+
+def test_weaving_is_rolled_out_in_the_model_and_executed_in_the_env_from_the_same_states(tmp_path):
+    (tmp_path / "checkpoint").mkdir()
+    write_debug_checkpoint(tmp_path / "checkpoint", 0.0, {"vehicles_count": 8, "duration": 4.0})
+    rows = proposal_check.weave_check(
+        str(tmp_path), episodes=2, lead=5, env={"vehicles_count": 8, "duration": 4.0}
+    )
+    assert [r["steer_amplitude"] for r in rows] == list(proposal_check.WEAVES)
+    for r in rows:
+        assert r["states"] + r["ended"] >= 1 and r["C"] >= 0.0 and r["C_env"] >= 0.0
+    # the env's comfort term prices full weaving far below holding the wheel
+    assert rows[-1]["R_env"] < rows[0]["R_env"] - 5.0

@@ -16,7 +16,9 @@ loop, :func:`wmrmoe_ray.core.planner._rollout`), in three variants of drawing th
 
 and, beside them, the memory expert's and the rule expert's proposals of the same decision (the
 planner's own first iteration). Prints, per variant, the mean predicted return R, cost C and the
-share with C <= d_H, and the actor's mean pre-squash std. No Ray.
+share with C <= d_H, and the actor's mean pre-squash std. Then :func:`weave_check` (does the
+model price weaving as the env does, from the same states) and :func:`actor_alone` (the RL expert
+driving by itself). No Ray.
 """
 
 from __future__ import annotations
@@ -197,6 +199,73 @@ def actor_alone(
     return out
 
 
+WEAVES = (0.0, 0.3, 1.0)  # steering amplitude of the weave_check sequences (alternating sign)
+
+
+def weave_check(
+    policy_dir: str, density: str = "medium", episodes: int = 8, seed_bank: int = 1, lead: int = 20,
+    env: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Does the world model price weaving as the env does? From the same states (IDM-MOBIL drives
+    ``lead`` steps while the checkpoint's world model filters its posterior), the planner's
+    horizon of steering alternating +-amp (acceleration 0) is rolled out in the model (16 latent
+    samples) and executed in the env; one row per amplitude: predicted and realised mean R and C,
+    and the realised episodes that ended (collision or departure) within the horizon."""
+    from wmrmoe_ray.core.imagination import packed
+    from wmrmoe_ray.core.planner import _rollout
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy
+    from wmrmoe_ray.eval.seeds import eval_seeds
+
+    env_cfg = CMDPConfig.from_dict({**(env or {}), "density": density})
+    agent = CheckpointBatchPolicy(policy_dir, env_cfg, {}).agent
+    wm, pc, rule = agent.parts.world_model, agent.cfg.planner, agent.parts.rule
+    H, kernel, gen = pc.horizon, packed(wm), torch.Generator().manual_seed(0)
+    sums = {amp: {"R": [], "C": [], "R_env": [], "C_env": [], "ended": 0} for amp in WEAVES}
+    for seed in eval_seeds(episodes, seed_bank):
+        for amp in WEAVES:
+            e = HighwayCMDPEnv(env_cfg)
+            obs, _ = e.reset(seed=seed)
+            latent, prev, first, alive = wm.initial_state(1), torch.zeros(1, 2), torch.ones(1), True
+            for _ in range(lead):  # the same lead-in for every amplitude (the env is deterministic)
+                with torch.no_grad():
+                    o = torch.tensor(obs[None], dtype=torch.float32)
+                    latent, _ = wm.obs_step(latent, prev, o, first)
+                    prev = rule(o).clamp(-1.0, 1.0)
+                obs, _, term, trunc, _ = e.step(prev[0].numpy().astype(np.float64))
+                first, alive = torch.zeros(1), not (term or trunc)
+                if not alive:
+                    break
+            if not alive:
+                continue
+            with torch.no_grad():
+                o = torch.tensor(obs[None], dtype=torch.float32)
+                latent, _ = wm.obs_step(latent, prev, o, first)
+            steer = amp * (-1.0) ** torch.arange(H, dtype=torch.float32)
+            seq = torch.stack([torch.zeros(H), steer], 1)
+            with torch.no_grad():
+                _, r, c = _rollout(
+                    wm, latent, seq.expand(1, 16, H, 2).clone(), None, cfg=pc, generator=gen, obs=o,
+                    actor=None, rule=None, rule_noise=None, critic=None, lagrange_lambda=0.0,
+                    prev_action=prev, kernel=kernel,
+                )  # fmt: skip
+            r_env = c_env = 0.0
+            for k in range(H):
+                obs, rew, term, trunc, info = e.step(seq[k].numpy().astype(np.float64))
+                r_env, c_env = r_env + (pc.gamma**k) * rew, c_env + (pc.gamma_c**k) * info["cost"]
+                if term or trunc:
+                    sums[amp]["ended"] += int(bool(term))
+                    break
+            for key, v in (("R", r.mean()), ("C", c.mean()), ("R_env", r_env), ("C_env", c_env)):
+                sums[amp][key].append(float(v))
+    return [
+        {"steer_amplitude": amp, "states": len(v["R"]), "ended": v["ended"],
+         **{k: float(np.mean(v[k])) if v[k] else math.nan for k in ("R", "C", "R_env", "C_env")}}
+        for amp, v in sums.items()
+    ]  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m wmrmoe_ray.offline.proposal_check", description=__doc__.split("\n\n")[0]
@@ -219,6 +288,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{r['feasible']:.2f} |"
         )
     print(f"actor's mean pre-squash std on these states: {rows[0]['actor_std']:.3f}")
+    print(
+        "\n| steer +-amp alternating, accel 0 | states | model R | env R | model C | env C | ended in env |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for w in weave_check(a.policy, a.density, 2 * a.episodes, a.seed_bank):
+        print(
+            f"| {w['steer_amplitude']:.1f} | {w['states']} | {w['R']:.2f} | {w['R_env']:.2f} | "
+            f"{w['C']:.2f} | {w['C_env']:.2f} | {w['ended']} |"
+        )
     alone = actor_alone(a.policy, a.density, a.episodes, a.seed_bank)
     print(
         f"the RL expert alone (its mean action, no planner), {alone['episodes']} episodes: "
