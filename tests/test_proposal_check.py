@@ -30,6 +30,7 @@ def test_the_rl_expert_alone_drives_whole_episodes(tmp_path):
     out = proposal_check.actor_alone(str(tmp_path), episodes=2, env=ENV)
     assert out["crashes"] + out["departures"] <= 2 and len(out["steps"]) == 2
     assert all(1 <= n <= 20 for n in out["steps"]) and len(out["mean_action"]) == 2
+    assert proposal_check.actor_alone(str(tmp_path), episodes=2, env=ENV) == out  # repeatable
 
 
 def test_weaving_is_rolled_out_in_the_model_and_executed_in_the_env_from_the_same_states(tmp_path):

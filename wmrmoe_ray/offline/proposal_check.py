@@ -179,10 +179,12 @@ def actor_alone(
         env = HighwayCMDPEnv(env_cfg)
         obs, _ = env.reset(seed=seed)
         latent, prev, first = wm.initial_state(1), torch.zeros(1, 2), torch.ones(1)
+        gen = torch.Generator().manual_seed(seed)  # the posterior's samples: repeatable per episode
         done, t = False, 0
         while not done:
             with torch.no_grad():
-                latent, _ = wm.obs_step(latent, prev, torch.tensor(obs[None], dtype=torch.float32), first)
+                o = torch.tensor(obs[None], dtype=torch.float32)
+                latent, _ = wm.obs_step(latent, prev, o, first, generator=gen)
                 prev = actor.mode(wm.features(latent)).clamp(-1.0, 1.0)
             actions.append(prev[0].numpy())
             obs, _, term, trunc, info = env.step(prev[0].numpy().astype(np.float64))
@@ -231,7 +233,7 @@ def weave_check(
             for _ in range(lead):  # the same lead-in for every amplitude (the env is deterministic)
                 with torch.no_grad():
                     o = torch.tensor(obs[None], dtype=torch.float32)
-                    latent, _ = wm.obs_step(latent, prev, o, first)
+                    latent, _ = wm.obs_step(latent, prev, o, first, generator=gen)
                     prev = rule(o).clamp(-1.0, 1.0)
                 obs, _, term, trunc, _ = e.step(prev[0].numpy().astype(np.float64))
                 first, alive = torch.zeros(1), not (term or trunc)
@@ -241,7 +243,7 @@ def weave_check(
                 continue
             with torch.no_grad():
                 o = torch.tensor(obs[None], dtype=torch.float32)
-                latent, _ = wm.obs_step(latent, prev, o, first)
+                latent, _ = wm.obs_step(latent, prev, o, first, generator=gen)
             steer = amp * (-1.0) ** torch.arange(H, dtype=torch.float32)
             seq = torch.stack([torch.zeros(H), steer], 1)
             with torch.no_grad():
