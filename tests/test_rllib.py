@@ -64,10 +64,6 @@ def test_compiles_and_reports_namespaced_metrics(trained):
         assert any(k.startswith(prefix) for k in learner), f"no {prefix} metrics: {sorted(learner)}"
     runners = last["env_runners"]
     assert any(k.startswith("env/") for k in runners) and any(k.startswith("planner/") for k in runners)
-    # the router weights and each expert's share of the final elites they are distilled toward
-    for kind in ("w", "elite"):
-        shares = [runners[f"planner/{kind}_{e}"] for e in ("rl", "memory", "rule")]
-        assert sum(shares) == pytest.approx(1.0, abs=1e-4), (kind, shares)
     assert last["wmrmoe/learner_updates"] > 0 and last["wmrmoe/env_steps"] == 40
     assert np.isfinite(learner["wm/loss"])
     # sequential sampling: the runners sample only while the driver waits, so their fraction is at
@@ -128,6 +124,49 @@ def test_warming_the_planner_changes_no_later_action():
 
     (a0, g0, c0), (a1, g1, c1) = actions(False), actions(True)
     assert torch.equal(a0, a1) and torch.equal(g0, g1) and c0 == c1 == 1
+
+
+def test_episode_metrics_average_router_weights_and_elite_shares_over_planned_steps():
+    """The callbacks' per-episode means (a fake episode: deterministic, unlike which episodes a
+    short training run happens to finish)."""
+    from wmrmoe_ray.rllib.callbacks import WMRMoECallbacks
+
+    steps = [  # (planned, router weights, elite shares)
+        (0.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        (1.0, [0.2, 0.5, 0.3], [0.1, 0.6, 0.3]),
+        (1.0, [0.4, 0.3, 0.3], [0.3, 0.4, 0.3]),
+    ]
+
+    class Episode:
+        def __init__(self):
+            self.custom_data, self.t = {}, 0
+
+        def get_infos(self, i):
+            return {"cost": 0.5, "speed": 20.0}
+
+        def get_extra_model_outputs(self, key, i):
+            planned, w, share = steps[self.t]
+            return {"trace_planned": planned, "trace_router_weights": w, "trace_elite_share": share}.get(
+                key, 0.0
+            )
+
+    class Logger:
+        def __init__(self):
+            self.values = {}
+
+        def log_value(self, key, value, **kwargs):
+            self.values[key] = value
+
+    cb, ep, log = WMRMoECallbacks(), Episode(), Logger()
+    for t in range(3):
+        ep.t = t
+        cb.on_episode_step(episode=ep)
+    cb.on_episode_end(episode=ep, metrics_logger=log)
+    assert log.values["planner/w_rl"] == pytest.approx(0.3) and log.values[
+        "planner/elite_rl"
+    ] == pytest.approx(0.2)
+    assert log.values["planner/elite_memory"] == pytest.approx(0.5)
+    assert log.values["planner/planned_frac"] == pytest.approx(2 / 3)
 
 
 def test_runner_weights_and_lambda_equal_the_learners(trained):
