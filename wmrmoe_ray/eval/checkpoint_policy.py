@@ -103,16 +103,17 @@ class CheckpointBatchPolicy:
         self._gen = torch.Generator().manual_seed(seed)
         self._state: dict[str, torch.Tensor] = {}
         self._first = torch.ones(0, dtype=torch.bool)
-        self._sums = torch.zeros(0, len(_STAT_NAMES), dtype=torch.float64)
-        self._n = torch.zeros(0, dtype=torch.float64)
-        self._prop = torch.zeros(0, len(_PROPOSAL_STATS) + 1, len(EXPERT_NAMES), dtype=torch.float64)
-        self._prop_n = torch.zeros(0, len(EXPERT_NAMES), dtype=torch.float64)
+        self._clear_stats(0)
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
         k = len(seeds)
         self._gen = torch.Generator().manual_seed(self._base_seed * 1_000_003 + int(seeds[0]))
         self._state = self.agent.initial_state(k)
         self._first = torch.ones(k, dtype=torch.bool)
+        self._clear_stats(k)
+
+    def _clear_stats(self, k: int) -> None:
+        """Per-episode sums of the reported trace statistics for ``k`` episodes."""
         self._sums = torch.zeros(k, len(_STAT_NAMES), dtype=torch.float64)
         self._n = torch.zeros(k, dtype=torch.float64)
         self._prop = torch.zeros(k, len(_PROPOSAL_STATS) + 1, len(EXPERT_NAMES), dtype=torch.float64)
