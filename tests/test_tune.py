@@ -35,6 +35,8 @@ def test_every_sweep_file_loads_validates_and_builds(path, smoke, tmp_path):
                     assert getattr(getattr(method, section), name) == pytest.approx(value)
             if "ablation" in cell and cell["ablation"] == "no_rule_expert":
                 assert not method.planner.use_rule_expert
+            if cell.get("algo", "wmrmoe") != "wmrmoe":  # a baseline's config, at the sweep's preset
+                assert type(method).__name__.endswith("BaselineConfig")
     else:
         assert spec.checkpoints
     if smoke:
@@ -57,6 +59,8 @@ def test_ablations_cover_the_paper_table():
         ({"budget": {"densities": ["extreme"]}}, "extreme"),
         ({"grid": {"planner.horizon": [0]}}, "planner.horizon"),
         ({"runners": {"num_env_runners": -1}}, "num_env_runners"),
+        ({"grid": {"algo": ["sak"]}}, "grid.algo: unknown"),
+        ({"grid": {"algo": ["sac"], "planner.horizon": [5]}}, "a baseline's cell takes only"),
     ],
 )
 def test_bad_sweep_input_names_the_problem(overrides, message):

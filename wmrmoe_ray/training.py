@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from wmrmoe_ray.baselines.config import ALGOS
 from wmrmoe_ray.cli.common import (
     UsageError,
     add_assignments,
@@ -30,7 +31,7 @@ from wmrmoe_ray.cli.common import (
     parse_assignments,
     versions,
 )
-from wmrmoe_ray.core.strict_config import deep_merge
+from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
 
 RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "env_steps": ("wmrmoe/env_steps",),
@@ -74,6 +75,14 @@ RESULT_COLUMNS = {  # results.parquet column -> path in the RLlib result dict
     "learning_utilisation": ("wmrmoe/learning_utilisation",),
     "runner_utilisation": ("wmrmoe/runner_utilisation",),
 }
+# where a baseline reports a column under another name (RLlib's own learner metrics)
+ALGO_COLUMNS: dict[str, dict[str, tuple[str, ...]]] = {
+    "sac": {
+        "actor_loss": ("learners", "default_policy", "policy_loss"),
+        "critic_loss": ("learners", "default_policy", "qf_loss"),
+    },
+}
+ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["sac"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -82,6 +91,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train WM-RMoE (env runners plan, a central learner trains)",
         description="Train WM-RMoE on RLlib. Progress on screen; checkpoints, per-iteration results "
         "(Parquet) and the resolved config under --out.",
+    )
+    p.add_argument(
+        "--algo",
+        default="wmrmoe",
+        choices=ALGOS,
+        help="what to train: wmrmoe (the method, default) or a baseline (sac: RLlib's SAC; sac-lag: "
+        "SAC with a cost critic and a Lagrange multiplier on the episode cost); "
+        "--preset then gives the baseline's sizes and --method-set its keys (e.g. sac.actor_lr=1e-4)",
     )
     p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")
     p.add_argument("--stop-env-steps", type=int, required=True, help="stop after this many env steps")
@@ -203,9 +220,23 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
         except ValueError as exc:
             raise UsageError(f"--seed {args.seed}: {exc}") from None
         overrides = deep_merge(overrides, {"training": {"seed": args.seed}})
-    if args.safety_layer is not None:
+    algo = getattr(args, "algo", "wmrmoe")
+    if algo != "wmrmoe" and args.safety_layer not in (None, "off"):
+        raise UsageError(
+            f"--safety-layer {args.safety_layer}: the rule safety layer wraps WM-RMoE's planner; "
+            f"--algo {algo} has none. Drop --safety-layer, or train --algo wmrmoe."
+        )
+    if args.safety_layer is not None and algo == "wmrmoe":
         overrides = deep_merge(overrides, {"safety": {"layer": args.safety_layer}})
-    method = MethodConfig.from_preset(args.preset, overrides)
+    if algo == "wmrmoe":
+        method = MethodConfig.from_preset(args.preset, overrides)
+    else:
+        from wmrmoe_ray.baselines.config import baseline_config
+
+        try:
+            method = baseline_config(algo, args.preset, overrides)
+        except ConfigError as exc:
+            raise UsageError(f"--algo {algo}: {exc}") from None
     env_cfg = CMDPConfig.from_dict(parse_assignments(args.env_set, "--env-set"))
     out = Path(args.out)
     ckpt = out / "checkpoint"
@@ -215,7 +246,16 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError("--resume and --overwrite contradict each other; pick one.")
         resume_from = resume_checkpoint(ckpt, trust=args.trust_checkpoint)
         saved = json.loads((out / "config.json").read_text())
-        saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
+        saved_algo = saved.get("algo", "wmrmoe")
+        if saved_algo != algo:
+            raise UsageError(
+                f"--resume: {out} holds a run of --algo {saved_algo}, not {algo}; resume it with "
+                f"--algo {saved_algo}, or start a new --out."
+            )
+        if algo == "wmrmoe":
+            saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
+        else:
+            saved_method = saved["method"]
         if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
@@ -263,6 +303,10 @@ def _check_checkpoint(ckpt: Path, trust: bool = False) -> None:
 
 def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
     from wmrmoe_ray.envs import ENV_ID
+
+    algo = getattr(args, "algo", "wmrmoe")
+    if algo != "wmrmoe":
+        return _baseline_config(algo, method, env_cfg, args)
     from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
     cfg = (
@@ -287,6 +331,25 @@ def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
     return cfg
+
+
+def _baseline_config(algo: str, method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
+    """A baseline's RLlib config: the same env, env runners and learner placement as the method's."""
+    from wmrmoe_ray.baselines.build import baseline_algo_config
+
+    return baseline_algo_config(
+        algo,
+        method,
+        env_cfg.to_dict(),
+        num_env_runners=args.num_env_runners,
+        num_envs_per_runner=args.num_envs_per_runner,
+        rollout_fragment_length=args.rollout_fragment_length,
+        custom_resources={args.rollout_resource: 1} if args.rollout_resource else {},
+        gpus_per_env_runner=args.gpus_per_env_runner,
+        learner_gpus=1 if args.learner_device == "cuda" else 0,
+        save_replay=args.save_replay,
+        learner_threads=args.learner_threads or None,
+    )
 
 
 def _diff(full: dict[str, Any], preset: str) -> dict[str, Any]:
@@ -314,9 +377,10 @@ def _get(result: dict[str, Any], path: tuple[str, ...]) -> float:
         return math.nan
 
 
-def result_row(result: dict[str, Any], wall_s: float) -> dict[str, float]:
+def result_row(result: dict[str, Any], wall_s: float, algo: str = "wmrmoe") -> dict[str, float]:
     row = {"iteration": float(result.get("training_iteration", math.nan)), "wall_s": wall_s}
-    for name, path in RESULT_COLUMNS.items():
+    columns = {**RESULT_COLUMNS, **ALGO_COLUMNS.get(algo, {})}
+    for name, path in columns.items():
         row[name] = _get(result, path)
     row["SR"] = row["SR"] * 100.0 if not math.isnan(row["SR"]) else math.nan
     return row
@@ -440,6 +504,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         write_json(
             out / "config.json",
             {
+                "algo": getattr(args, "algo", "wmrmoe"),
                 "method": method.to_dict(),
                 "env_config": env_cfg.to_dict(),
                 "preset": args.preset,
@@ -488,17 +553,16 @@ def cmd_train(args: argparse.Namespace) -> int:
                 )
         _record_placement(algo, out, ray)
         last_steps, last_t = algo._env_steps, time.perf_counter()
+        planner_start = getattr(method.training, "planner_start_steps", 0)  # baselines: no planner
         marks = [
             m
-            for m in snapshot_marks(
-                args.stop_env_steps, args.snapshot_every, method.training.planner_start_steps
-            )
+            for m in snapshot_marks(args.stop_env_steps, args.snapshot_every, planner_start)
             if m > algo._env_steps
         ]
         while algo._env_steps < args.stop_env_steps:
             result = algo.train()
             now = time.perf_counter()
-            row = result_row(result, wall_offset + now - t_start)
+            row = result_row(result, wall_offset + now - t_start, getattr(args, "algo", "wmrmoe"))
             row["steps_per_s"] = (algo._env_steps - last_steps) / max(now - last_t, 1e-9)
             row["time"] = datetime.datetime.now(datetime.UTC)
             last_steps, last_t = algo._env_steps, now

@@ -32,6 +32,10 @@ DELEGATED = {
         "per-part costs of training and a model of steps/s at scale",
     ),
     "bench soak": ("wmrmoe_ray.bench.soak", "memory of the driver and runners over a long training run"),
+    "bench reference": (
+        "wmrmoe_ray.bench.reference",
+        "a baseline's learner on a standard gymnasium task (SAC on Pendulum-v1)",
+    ),
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
     "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
     "report table": ("wmrmoe_ray.report.table", "one table of saved evaluation summaries (results/)"),

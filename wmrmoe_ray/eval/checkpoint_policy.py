@@ -18,8 +18,10 @@ from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
 from wmrmoe_ray.rllib.policy_file import (
     POLICY_FILE,
+    checkpoint_payload,
     is_preloaded,
     load_policy_payload,
+    payload_algo,
     resolve_checkpoint_dir,
 )
 
@@ -191,9 +193,14 @@ class CheckpointPolicy:
 
 
 def _is_checkpoint(path: str) -> bool:
-    if is_preloaded(path):
-        return True
-    return os.path.isdir(path) and os.path.isfile(os.path.join(resolve_checkpoint_dir(path), POLICY_FILE))
+    """A WM-RMoE checkpoint: a policy file that no baseline wrote (an unreadable one is taken, so
+    that loading it says what is wrong with it)."""
+    if not is_preloaded(path) and not (
+        os.path.isdir(path) and os.path.isfile(os.path.join(resolve_checkpoint_dir(path), POLICY_FILE))
+    ):
+        return False
+    payload = checkpoint_payload(path)
+    return payload is None or payload_algo(payload) == "wmrmoe"
 
 
 register_checkpoint_loader(_is_checkpoint, CheckpointPolicy, CheckpointBatchPolicy)

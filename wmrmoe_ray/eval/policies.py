@@ -10,6 +10,7 @@ registering a builder with :func:`register_builder` or :func:`register_checkpoin
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -82,7 +83,7 @@ class PolicySpec:
             path = os.path.dirname(path)
         layer = (self.options.get("safety") or {}).get("layer")
         suffix = {"rule": "+rule-safety-layer", "off": "+no-safety-layer"}.get(str(layer), "")
-        return f"wm-rmoe:{os.path.basename(path)}{suffix}"
+        return f"{_checkpoint_algo_label(self.path)}:{os.path.basename(path)}{suffix}"
 
     def build(self, env_cfg: CMDPConfig) -> Policy:
         self._preload()
@@ -104,6 +105,16 @@ class PolicySpec:
         """Whether :meth:`build_batch` gives a batched policy."""
         self._preload()
         return self.name == "checkpoint" and _resolve_batch_loader(self.path or "") is not None
+
+
+@functools.lru_cache(maxsize=64)
+def _checkpoint_algo_label(path: str) -> str:
+    """``wm-rmoe`` for the method's checkpoints, the algo's name for a baseline's (``sac``)."""
+    from wmrmoe_ray.rllib.policy_file import checkpoint_payload, payload_algo
+
+    payload = checkpoint_payload(path)
+    algo = "wmrmoe" if payload is None else payload_algo(payload)
+    return "wm-rmoe" if algo == "wmrmoe" else algo
 
 
 Builder = Callable[[CMDPConfig, dict[str, Any]], Policy]
@@ -172,7 +183,7 @@ def _ensure_loaders() -> None:
         __import__(module)
 
 
-_LOADER_MODULES: list[str] = ["wmrmoe_ray.eval.checkpoint_policy"]
+_LOADER_MODULES: list[str] = ["wmrmoe_ray.eval.checkpoint_policy", "wmrmoe_ray.baselines.policy"]
 
 
 # -- built-in policies ------------------------------------------------------------------------

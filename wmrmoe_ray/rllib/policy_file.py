@@ -47,12 +47,20 @@ def resolve_checkpoint_dir(path: str) -> str:
 
 
 def save_policy(
-    path: str, module_state: dict[str, Any], method: dict[str, Any], env_config: dict[str, Any]
+    path: str,
+    module_state: dict[str, Any],
+    method: dict[str, Any],
+    env_config: dict[str, Any],
+    algo: str = "wmrmoe",
 ) -> None:
-    """Write ``path/wmrmoe_policy.pt`` (atomically) from a module state dict (tensors or arrays)."""
+    """Write ``path/wmrmoe_policy.pt`` (atomically) from a module state dict (tensors or arrays).
+
+    ``algo`` names what trained it (``wmrmoe train --algo``); ``method`` is then that algorithm's
+    config (the method's, or a baseline's)."""
     state = {k: torch.as_tensor(v).detach().cpu().clone() for k, v in module_state.items()}
     payload = {
         "format": "wmrmoe_policy/1",
+        "algo": algo,
         "method": method,
         "env_config": env_config,
         "state_dict": state,
@@ -75,3 +83,20 @@ def load_policy_payload(path: str) -> dict[str, Any]:
     if not isinstance(payload, dict) or payload.get("format") != "wmrmoe_policy/1":
         raise ValueError(f"{file!r} is not a wmrmoe policy file (format mismatch).")
     return payload
+
+
+def payload_algo(payload: dict[str, Any]) -> str:
+    """The algorithm that wrote a policy file (files written before ``--algo`` existed: ``wmrmoe``)."""
+    return str(payload.get("algo", "wmrmoe"))
+
+
+def checkpoint_payload(path: str) -> dict[str, Any] | None:
+    """The policy file of a checkpoint or run directory ``path``, or None where it has none or it
+    cannot be read (the loader that takes ``path`` then says which)."""
+    ckpt = resolve_checkpoint_dir(path)
+    if not (is_preloaded(ckpt) or os.path.isfile(os.path.join(ckpt, POLICY_FILE))):
+        return None
+    try:
+        return load_policy_payload(ckpt)
+    except ValueError:
+        return None

@@ -5,7 +5,9 @@ search over ``d_H``), each trained by one Tune trial and then evaluated by the h
 listed densities. ``kind: eval`` files evaluate given checkpoints instead of training.
 
 Cell parameters are dotted paths: ``planner.horizon`` (a :class:`MethodConfig` key),
-``env.density`` (a :class:`CMDPConfig` key) or ``ablation`` (a name from :data:`ABLATIONS`).
+``env.density`` (a :class:`CMDPConfig` key), ``ablation`` (a name from :data:`ABLATIONS`) or
+``algo`` (``wmrmoe``, the default, or a baseline of ``wmrmoe train --algo``: its cells take the
+baseline's config at the sweep's preset, and method keys other than ``training.seed`` are refused).
 ``training.seed`` is the seed axis: tables report mean +- std over it.
 """
 
@@ -18,6 +20,7 @@ from typing import Any, Literal
 
 import yaml
 
+from wmrmoe_ray.baselines.config import ALGOS, baseline_config
 from wmrmoe_ray.core.config import MethodConfig
 from wmrmoe_ray.core.strict_config import ConfigError, check_range, deep_merge, from_mapping, to_dict
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor
@@ -31,6 +34,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_rule_expert": {"planner": {"use_rule_expert": False}},
 }
 SEED_KEY = "training.seed"
+ALGO_KEY = "algo"
 
 
 @dataclass(frozen=True)
@@ -145,6 +149,10 @@ class SweepSpec:
                 unknown = [v for v in values if v not in ABLATIONS]
                 if unknown:
                     raise ConfigError(f"grid.ablation: unknown {unknown}; choose from {sorted(ABLATIONS)}.")
+            if key == ALGO_KEY:
+                unknown = [v for v in values if v not in ALGOS]
+                if unknown:
+                    raise ConfigError(f"grid.algo: unknown {unknown}; choose from {', '.join(ALGOS)}.")
         if self.max_concurrent_trials < 0:
             raise ConfigError("max_concurrent_trials must be >= 0.")
         # every cell must build: the method and env configs are strict
@@ -162,17 +170,33 @@ class SweepSpec:
         return cells
 
 
-def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[MethodConfig, CMDPConfig]:
-    """The method and env configs of one cell (strict; raises ConfigError naming the key)."""
-    method = deep_merge({}, spec.method)
+def cell_algo(cell: dict[str, Any]) -> str:
+    """What a cell trains: ``wmrmoe`` unless its ``algo`` names a baseline."""
+    return str(cell.get(ALGO_KEY, "wmrmoe"))
+
+
+def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[Any, CMDPConfig]:
+    """The method (or the baseline's) and env configs of one cell (strict; raises ConfigError
+    naming the key)."""
+    algo = cell_algo(cell)
+    method = deep_merge({}, spec.method if algo == "wmrmoe" else {})
     env = dict(spec.env)
     for key, value in cell.items():
+        if key == ALGO_KEY:
+            continue
+        if algo != "wmrmoe" and not key.startswith("env.") and key != SEED_KEY:
+            raise ConfigError(
+                f"cell {cell_label(cell)!r}: {key} is a WM-RMoE setting; a baseline's cell takes "
+                f"only {SEED_KEY} and env.* keys."
+            )
         if key == "ablation":
             method = deep_merge(method, ABLATIONS[value])
         elif key.startswith("env."):
             env[key[4:]] = value
         else:
             method = deep_merge(method, _nest(key, value))
+    if algo != "wmrmoe":
+        return baseline_config(algo, spec.preset, method), CMDPConfig.from_dict(env)
     return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
 
 

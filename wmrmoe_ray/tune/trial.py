@@ -15,7 +15,7 @@ from typing import Any
 from ray import tune
 
 from wmrmoe_ray.core.strict_config import from_mapping
-from wmrmoe_ray.tune.spec import cell_configs
+from wmrmoe_ray.tune.spec import cell_algo, cell_configs
 
 TRIAL_RESULT_KEYS = ("env_steps", "SR", "AER", "AEC", "lambda", "w_rl", "w_memory", "w_rule")
 
@@ -47,11 +47,24 @@ def _inject_faults(seed: int, checkpointed: bool) -> None:
         raise InjectedTrialFault(f"{RAISE_ONCE_ENV}: raised once after a checkpoint (seed {seed})")
 
 
-def build_algo_config(method: Any, env_cfg: Any, runners: Any) -> Any:
+def build_algo_config(method: Any, env_cfg: Any, runners: Any, algo: str = "wmrmoe") -> Any:
     from wmrmoe_ray.envs import ENV_ID
-    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
     custom = {runners.rollout_resource: 1} if runners.rollout_resource else {}
+    if algo != "wmrmoe":
+        from wmrmoe_ray.baselines.build import baseline_algo_config
+
+        return baseline_algo_config(
+            algo,
+            method,
+            env_cfg.to_dict(),
+            num_env_runners=runners.num_env_runners,
+            num_envs_per_runner=runners.num_envs_per_runner,
+            rollout_fragment_length=runners.rollout_fragment_length,
+            custom_resources=custom,
+        )
+    from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
+
     return (
         WMRMoEConfig()
         .environment(ENV_ID, env_config=env_cfg.to_dict())
@@ -81,7 +94,8 @@ def train_trial(config: dict[str, Any]) -> None:
     spec = from_mapping(SweepSpec, config["spec"])
     cell = dict(config["cell"])
     method, env_cfg = cell_configs(spec, cell)
-    algo_cfg = build_algo_config(method, env_cfg, spec.runners)
+    algo_name = cell_algo(cell)
+    algo_cfg = build_algo_config(method, env_cfg, spec.runners, algo_name)
     algo = algo_cfg.build_algo()
     try:
         ckpt = tune.get_checkpoint()
@@ -101,7 +115,7 @@ def train_trial(config: dict[str, Any]) -> None:
         while algo._env_steps < stop:
             _inject_faults(seed, checkpointed)
             result = algo.train()
-            row = result_row(result, time.perf_counter() - t0)
+            row = result_row(result, time.perf_counter() - t0, algo_name)
             row["runner_nodes"] = ",".join(runner_nodes)
             row["trial_node"] = trial_node
             row["restored_env_steps"] = restored_env_steps  # 0 unless it continued a checkpoint

@@ -1,0 +1,174 @@
+"""Settings of the baselines that ``wmrmoe train --algo NAME`` trains (no Ray, no torch).
+
+Each baseline has one frozen config with the same strictness as the method's
+(:mod:`wmrmoe_ray.core.strict_config`): ``--method-set sac.actor_lr=1e-4`` sets a key, an unknown
+key or an out-of-range value is an error naming the fix. Presets give the sizes: ``debug`` for the
+tests, ``cpu`` for this 2-core machine, ``paper`` for the sizes of SAC's paper (Haarnoja et al.
+2018: 256 x 256 networks, one update of 256 transitions per env step).
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from wmrmoe_ray.core.strict_config import (
+    ConfigError,
+    check_range,
+    deep_merge,
+    from_mapping,
+    to_dict,
+)
+
+ALGOS = ("wmrmoe", "sac", "sac-lag")  # `wmrmoe train --algo`; wmrmoe is the method, the rest baselines
+BASELINES = tuple(a for a in ALGOS if a != "wmrmoe")
+
+
+@dataclass(frozen=True)
+class SACSettings:
+    """RLlib's SAC (new API stack), configured: these keys map onto ``SACConfig.training`` and
+    ``DefaultModelConfig``. RLlib's defaults are kept for everything not named here (twin Q,
+    Huber critic loss, target entropy ``-dim(A)``, prioritized episode replay with alpha 0.6 and
+    beta 0.4, squashed Gaussian policy)."""
+
+    hidden: tuple[int, ...] = (256, 256)  # units of the policy's and each Q network's MLP
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    initial_alpha: float = 1.0
+    gamma: float = 0.99
+    tau: float = 0.005  # Polyak rate of the target Q networks
+    n_step: int = 1  # n-step returns (RLlib's n_step)
+    batch_size: int = 256  # transitions per update
+    # updates per sampled env step (RLlib's training_intensity = updates_per_step * batch_size,
+    # replayed transitions per sampled one)
+    updates_per_step: float = 1.0
+    learning_starts: int = 5_000  # env steps sampled before the first update
+    replay_capacity: int = 1_000_000  # transitions kept
+
+    def validate(self) -> None:
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ConfigError(f"sac.hidden={list(self.hidden)}: give one or more layer widths >= 1.")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "initial_alpha"):
+            check_range(f"sac.{name}", getattr(self, name), 0.0, lo_open=True)
+        check_range("sac.gamma", self.gamma, 0.0, 1.0, hi_open=True)
+        check_range("sac.tau", self.tau, 0.0, 1.0, lo_open=True)
+        check_range("sac.n_step", self.n_step, 1, 100)
+        check_range("sac.batch_size", self.batch_size, 1)
+        check_range("sac.updates_per_step", self.updates_per_step, 0.0, 64.0, lo_open=True)
+        check_range("sac.learning_starts", self.learning_starts, 0)
+        check_range("sac.replay_capacity", self.replay_capacity, 1)
+
+    @property
+    def training_intensity(self) -> float:
+        return self.updates_per_step * self.batch_size
+
+
+@dataclass(frozen=True)
+class BaselineTraining:
+    seed: int = 0  # the training seed (RLlib's seed; --seed)
+
+    def validate(self) -> None:
+        check_range("training.seed", self.seed, 0)
+
+
+@dataclass(frozen=True)
+class SACBaselineConfig:
+    """``--algo sac``."""
+
+    sac: SACSettings = field(default_factory=SACSettings)
+    training: BaselineTraining = field(default_factory=BaselineTraining)
+
+    def validate(self) -> None:
+        self.sac.validate()
+        self.training.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+@dataclass(frozen=True)
+class LagrangeSettings:
+    """The multiplier of SAC-Lag, from the real episodes' cost against ``cost_limit``
+    (:class:`wmrmoe_ray.baselines.lagrange.PIDLagrange`): with ``kp = kd = 0`` it is projected
+    dual ascent with step ``ki`` (OmniSafe's ``Lagrange``), otherwise the PID Lagrangian of Stooke
+    et al. 2020 (OmniSafe's ``PIDLagrangian``)."""
+
+    # per-episode cost (the sum of the env's per-step cost, what AEC reports) the policy may spend;
+    # IDM-MOBIL spends 0.2 / 0.5 / 2.6 at low / medium / high density (runs of 100 episodes).
+    # Not tuned: a first value between IDM-MOBIL's medium and high
+    cost_limit: float = 2.0
+    init: float = 0.0  # lambda_0
+    ki: float = 0.01  # integral gain: lambda per unit of cost above the limit, per iteration
+    kp: float = 0.0  # proportional gain (0: plain dual ascent)
+    kd: float = 0.0  # derivative gain on the rise of the cost
+    ema: float = 0.9  # smoothing of the cost the derivative term reads (OmniSafe's pid_d_delay role)
+    max_value: float = 100.0  # projection cap on lambda
+
+    def validate(self) -> None:
+        check_range("lagrange.cost_limit", self.cost_limit, 0.0)
+        for name in ("ki", "kp", "kd"):
+            check_range(f"lagrange.{name}", getattr(self, name), 0.0)
+        check_range("lagrange.ema", self.ema, 0.0, 1.0, hi_open=True)
+        check_range("lagrange.max_value", self.max_value, 0.0, lo_open=True)
+        check_range("lagrange.init", self.init, 0.0, self.max_value)
+
+
+@dataclass(frozen=True)
+class SACLagBaselineConfig:
+    """``--algo sac-lag``: SAC with a cost critic and a Lagrange multiplier on the episode cost."""
+
+    sac: SACSettings = field(default_factory=SACSettings)
+    lagrange: LagrangeSettings = field(default_factory=LagrangeSettings)
+    training: BaselineTraining = field(default_factory=BaselineTraining)
+
+    def validate(self) -> None:
+        self.sac.validate()
+        self.lagrange.validate()
+        self.training.validate()
+        if self.sac.n_step != 1:
+            raise ConfigError(
+                f"sac.n_step={self.sac.n_step}: sac-lag reads each transition's cost from its step's "
+                "info, so it learns from one-step transitions only; set sac.n_step=1."
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+_CONFIGS: dict[str, type] = {"sac": SACBaselineConfig, "sac-lag": SACLagBaselineConfig}
+
+# sizes per preset; everything else is SACSettings' defaults (RLlib's and the SAC paper's)
+_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "sac": {
+        # a few hundred env steps in the tests: tiny networks, learning from the first iterations
+        "debug": {
+            "sac": {"hidden": [32, 32], "batch_size": 32, "learning_starts": 100, "updates_per_step": 0.25}
+        },
+        # this machine: the paper's networks at a quarter of its update rate (one update of 256 per 4
+        # env steps), so the main command's 110 000 steps train in the time of the method's run
+        "cpu": {"sac": {"updates_per_step": 0.25, "replay_capacity": 300_000}},
+        "paper": {},
+    }
+}
+_PRESETS["sac-lag"] = _PRESETS["sac"]  # the same sizes; the multiplier's settings are its own
+
+
+def baseline_config(algo: str, preset: str, overrides: Mapping[str, Any] | None = None) -> Any:
+    """The config of baseline ``algo`` at ``preset`` with nested ``overrides``; ConfigError naming
+    the fix for an unknown algo, preset or key."""
+    if algo not in _CONFIGS:
+        near = difflib.get_close_matches(algo, list(ALGOS), n=1, cutoff=0.4)
+        hint = f" Did you mean {near[0]!r}?" if near else ""
+        raise ConfigError(f"unknown --algo {algo!r}; choose one of {', '.join(ALGOS)}.{hint}")
+    presets = _PRESETS[algo]
+    if preset not in presets:
+        raise ConfigError(f"--algo {algo}: unknown preset {preset!r}; choose one of {', '.join(presets)}.")
+    return from_mapping(_CONFIGS[algo], deep_merge(presets[preset], overrides or {}))
+
+
+def baseline_from_saved(algo: str, data: Mapping[str, Any]) -> Any:
+    """The config saved with a run or a policy file (``to_dict`` form)."""
+    return from_mapping(_CONFIGS[algo], data)
