@@ -229,3 +229,47 @@ def test_the_baselines_sweep_trains_and_evaluates_every_algo(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     cells = {r["cell"] for r in pq.read_table(out / "episodes.parquet").to_pylist()}
     assert cells == {"algo=wmrmoe", "algo=sac", "algo=sac-lag"}
+
+
+def test_the_reference_benchmark_runs_and_writes_its_record(tmp_path):
+    """``wmrmoe bench reference`` at a tiny size (the learning check itself is the full command,
+    docs/BASELINES.md): it trains, evaluates deterministically and says whether the target held."""
+    out = tmp_path / "ref.json"
+    proc = _cli(
+        *("bench", "reference", "--algo", "sac-lag", "--preset", "debug", "--steps", 300),
+        *("--eval-episodes", 1, "--target", -1e9, "--out", out),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads(out.read_text())
+    assert record["passed"] and len(record["eval_returns"]) == 1 and record["curve"][-1]["env_steps"] >= 300
+    assert "PASSED" in proc.stdout
+    strict = _cli("bench", "reference", "--set", "sac.gama=0.9", "--steps", 10)
+    assert strict.returncode == 2 and "Did you mean 'gamma'" in strict.stderr
+
+
+def test_report_table_gives_a_sweeps_cells_over_training_seeds(tmp_path, capsys):
+    import pyarrow as pa
+
+    from wmrmoe_ray.report.table import main
+
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "sweep.json").write_text(json.dumps({"spec": {"name": "baselines"}}))
+    row = {"n_seeds": 3, "episodes": 300, "std_over": "seeds", "AS_mean": 25.0, "AS_std": 1.0}
+    rows = [
+        {**row, "cell": "algo=sac", "density": d, "SR_mean": sr, "SR_std": 5.0, "AER_mean": 120.0}
+        | {"AER_std": 10.0, "AEC_mean": 3.0, "AEC_std": 1.0}
+        for d, sr in (("high", 40.0), ("low", 90.0))
+    ]
+    pq.write_table(pa.Table.from_pylist(rows), sweep / "results.parquet")
+    assert main([str(sweep)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("| Algorithm | low SR (%)") and "high AEC |" in out[0]  # density order
+    assert out[2] == (
+        "| baselines: algo=sac (3 seeds, 100 eps each, ± over seeds) | 90.0 ± 5.0 | 120.0 ± 10.0 | 3.0 ± 1.0 "
+        "| 40.0 ± 5.0 | 120.0 ± 10.0 | 3.0 ± 1.0 |"
+    )
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "sweep.json").write_text("{}")
+    assert main([str(tmp_path / "empty")]) == 2
+    assert "not a readable sweep directory" in capsys.readouterr().err

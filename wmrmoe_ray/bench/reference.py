@@ -1,14 +1,16 @@
 """``wmrmoe bench reference``: a baseline's learner on a standard task, so that a weak highway result
 is not a broken implementation.
 
-Trains ``--algo`` (``sac``) with the same RLlib configuration that ``wmrmoe train --algo`` uses
+Trains ``--algo`` (``sac``, ``sac-lag``) with the same RLlib configuration that ``wmrmoe train --algo`` uses
 (:func:`wmrmoe_ray.baselines.sac.sac_config`; the ``paper`` preset by default: one update per env
 step, as SAC's paper and its usual Pendulum budget have it) on a
 gymnasium task (default ``Pendulum-v1``: SAC's usual check, solved near -150 to -200, a random
-policy near -1 200), then evaluates the final policy deterministically on ``--eval-episodes``
-fresh episodes, as ``wmrmoe eval`` does (the squashed Gaussian's mode). Prints one line per
-iteration and the verdict against ``--target``; writes the curve and the verdict to ``--out``
-(JSON) as it goes. Exit code 0 when the evaluated mean return reaches the target, 1 when not.
+policy near -1 200; a task without ``info["cost"]`` gives SAC-Lag zero costs, so its multiplier
+stays at 0 and the check is of its SAC part and its plumbing), then evaluates the final policy
+deterministically on ``--eval-episodes`` fresh episodes, as ``wmrmoe eval`` does (the squashed
+Gaussian's mode). Prints one line per iteration and the verdict against ``--target``; writes the
+curve and the verdict to ``--out`` (JSON) as it goes. Exit code 0 when the evaluated mean return
+reaches the target, 1 when not.
 
 Example::
 
@@ -57,7 +59,7 @@ def evaluate(policy_act: Any, env_id: str, episodes: int, seed: int) -> list[flo
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="wmrmoe bench reference", description=__doc__.split("\n\n")[0])
-    p.add_argument("--algo", choices=("sac",), default="sac")
+    p.add_argument("--algo", choices=("sac", "sac-lag"), default="sac")
     p.add_argument("--env", default="Pendulum-v1", help="gymnasium task (default: %(default)s)")
     p.add_argument("--steps", type=int, default=20_000, help="env steps to train (default: %(default)s)")
     p.add_argument("--preset", default="paper", help="the baseline's preset (default: %(default)s)")
@@ -91,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from wmrmoe_ray.baselines.policy import BaselineBatchPolicy
     from wmrmoe_ray.baselines.sac import BaselineSACConfig, sac_config
+    from wmrmoe_ray.baselines.sac_lag import BaselineSACLagConfig, sac_lag_config
 
     torch.set_num_threads(1)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
@@ -105,8 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     algo = None
     try:
-        config = BaselineSACConfig().environment(args.env).env_runners(num_env_runners=0)
-        algo = sac_config(cfg, config).build_algo()
+        config_class, apply = {
+            "sac": (BaselineSACConfig, sac_config),
+            "sac-lag": (BaselineSACLagConfig, sac_lag_config),
+        }[args.algo]
+        config = config_class().environment(args.env).env_runners(num_env_runners=0)
+        algo = apply(cfg, config).build_algo()
         while algo._env_steps < args.steps:
             result = algo.train()
             ret = float(result.get("env_runners", {}).get("episode_return_mean", np.nan))
@@ -119,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             record["curve"].append(point)
             print(
                 f"{point['env_steps']:>7d} env steps | {point['updates']:>7.0f} updates | "
-                f"training return (last 100 episodes) {ret:8.1f} | {point['wall_s']:6.0f} s",
+                f"training return (episodes finished this iteration) {ret:8.1f} | {point['wall_s']:6.0f} s",
                 file=sys.stderr,
                 flush=True,
             )

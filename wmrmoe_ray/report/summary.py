@@ -76,8 +76,8 @@ def density_cells(
 
 def paper_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
     """The paper's Table (density comparison) layout: one row per ``(algorithm, summary)``; a
-    density that an algorithm was not evaluated at shows ``-``."""
-    levels, cells = density_cells(rows)
+    density that an algorithm was not evaluated at shows ``-``; densities in low / medium / high order."""
+    levels, cells = density_cells(rows, ordered=True)
     head = "| Algorithm | " + " | ".join(f"{lv} SR (%) | {lv} AER | {lv} AEC" for lv in levels) + " |"
     lines = [head, "|---|" + "---|" * (3 * len(levels))]
     lines += [f"| {name} | " + " | ".join(row) + " |" for name, row in cells]

@@ -1,4 +1,8 @@
-"""``wmrmoe report table RESULT_DIR...``: one table of saved evaluation summaries (no Ray).
+"""``wmrmoe report table DIR...``: one table of saved evaluation summaries (no Ray).
+
+A ``DIR`` is an evaluation directory or a sweep directory (``wmrmoe tune --out``): a sweep gives one
+row per cell (e.g. ``algo=sac``), each metric as the mean ± std over the cell's training seeds
+(over episodes where the cell has one seed), from the sweep's per-cell table ``results.parquet``.
 
 Each directory holds what ``wmrmoe eval`` wrote: ``summary.json`` (per density AER, AEC, SR, AS,
 ATD as mean and std over episodes) and ``run.json`` (the policy, the episodes per density, the
@@ -45,10 +49,46 @@ def row_label(run: dict[str, Any]) -> str:
     return f"{label} ({run.get('episodes_per_density', '?')} eps, bank {run.get('seed_bank', '?')})"
 
 
+def is_sweep(path: Path) -> bool:
+    return (path / "sweep.json").is_file()
+
+
+def read_sweep(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """One ``(label, summary)`` per cell of a sweep directory: per density, SR, AER and AEC as the
+    mean and std over the cell's training seeds."""
+    from wmrmoe_ray.eval.outputs import read_parquet_records
+
+    try:
+        name = json.loads((path / "sweep.json").read_text())["spec"]["name"]
+        rows = read_parquet_records(path / "results.parquet")
+    except (FileNotFoundError, OSError) as exc:
+        raise TableError(f"{path}: the sweep has no results yet ({exc}); let `wmrmoe tune` finish") from None
+    except (ValueError, KeyError) as exc:
+        raise TableError(f"{path}: not a readable sweep directory ({exc})") from None
+    cells: dict[str, dict[str, Any]] = {}
+    seeds: dict[str, tuple[int, int, str]] = {}
+    for r in rows:
+        cells.setdefault(r["cell"], {})[r["density"]] = {
+            m: {"mean": float(r[f"{m}_mean"]), "std": float(r[f"{m}_std"])} for m in ("SR", "AER", "AEC")
+        }
+        seeds[r["cell"]] = (int(r["n_seeds"]), int(r["episodes"]), str(r["std_over"]))
+    out = []
+    for cell, summary in cells.items():
+        n, eps, over = seeds[cell]
+        plural = "s" if n != 1 else ""
+        out.append(
+            (f"{name}: {cell} ({n} seed{plural}, {eps // max(n, 1)} eps each, ± over {over})", summary)
+        )
+    return out
+
+
 def results_table(dirs: Sequence[Path]) -> str:
     """The paper's density table (SR, AER, AEC as mean ± std per density) of ``dirs``, in order."""
     rows = []
     for d in dirs:
+        if is_sweep(Path(d)):
+            rows += read_sweep(Path(d))
+            continue
         summary, run = read_result(Path(d))
         rows.append((row_label(run), summary))
     return paper_table(rows) + "\n"
@@ -56,7 +96,11 @@ def results_table(dirs: Sequence[Path]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="wmrmoe report table", description=__doc__.splitlines()[0])
-    p.add_argument("dirs", nargs="+", help="evaluation directories (summary.json + run.json)")
+    p.add_argument(
+        "dirs",
+        nargs="+",
+        help="evaluation directories (summary.json + run.json) or sweep directories (wmrmoe tune --out)",
+    )
     a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
         print(results_table([Path(d) for d in a.dirs]), end="")

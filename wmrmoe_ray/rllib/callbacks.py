@@ -15,7 +15,9 @@ from ray.rllib.callbacks.callbacks import RLlibCallback
 from wmrmoe_ray.core.router import EXPERT_NAMES
 from wmrmoe_ray.rllib.memory import keep_freed_memory
 
-WINDOW = 100  # episodes in the running means
+# episodes in the runner's running means; the driver merges each iteration's reduced runner metrics,
+# so a result (and results.parquet) holds the episodes finished in that iteration only
+WINDOW = 100
 
 
 class WMRMoECallbacks(RLlibCallback):
