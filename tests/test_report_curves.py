@@ -135,3 +135,21 @@ def test_compare_puts_evaluations_in_one_table_and_refuses_other_seeds(tmp_path)
     write_eval(tmp_path / "c", "idm-mobil", seed_bank=1)
     with pytest.raises(ReportError, match="same seed bank"):
         compare_rows([tmp_path / "a", tmp_path / "c"])
+
+
+def test_the_learning_check_compares_the_first_and_last_planned_windows(tmp_path):
+    from wmrmoe_ray.report.curves import learning_check
+
+    steps = np.arange(1, 101) * 1000.0  # 100 iterations of 1 000 env steps, 2 episodes each
+    aer = np.where(steps <= 30_000, 10.0, 50.0)  # prefill
+    aer = np.where((steps > 30_000) & (steps <= 50_000), 60.0 + (steps % 2000 > 0) * 4.0, aer)
+    aer = np.where(steps > 80_000, 80.0 + (steps % 2000 > 0) * 4.0, aer)
+    cols = {"env_steps": steps, "episodes": np.arange(1, 101) * 2.0, "AER": aer}
+    c = learning_check(cols, planner_start=30_000, window=20_000)
+    assert c["first_AER"] == pytest.approx(62.0) and c["last_AER"] == pytest.approx(82.0)
+    assert c["first_episodes"] == c["last_episodes"] == 40 and not c["overlap"]
+    # 20 iterations alternating +-2 around the mean: SE = sqrt(20 * 2^2 * 2^2) / 40
+    assert c["first_se"] == pytest.approx(math.sqrt(20 * 16) / 40)
+    assert c["z"] == pytest.approx(20.0 / math.hypot(c["first_se"], c["last_se"]))
+    short = learning_check(cols, planner_start=70_000, window=20_000)  # the last window stays planned
+    assert short["overlap"] and short["last_AER"] == pytest.approx(np.average(aer[steps > 80_000]))

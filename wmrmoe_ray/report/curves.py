@@ -6,7 +6,9 @@ holds the means over the episodes that *finished in that iteration* (``episodes`
 lifetime count, so an iteration's episode count is its difference to the row before); a bin
 averages its iterations weighted by those counts. ``planned`` is the mean over the bin's episodes
 of the share of their steps that the planner acted (the rest are the prefill policy's), so the
-phases are visible in the table.
+phases are visible in the table. Below it, the learning check of the issue "The paper's method
+drives by itself" (acceptance 3): the training AER of the first ``--check-window`` env steps after
+the planner's start against the last ``--check-window`` planned env steps, with its standard error.
 Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table.
 
 ``wmrmoe report compare EVAL_DIR... [--out FILE]``: one table, the paper's layout, of several
@@ -95,6 +97,77 @@ def learning_curve(cols: dict[str, np.ndarray], bin_steps: int) -> list[dict[str
     return rows
 
 
+def learning_check(
+    cols: dict[str, np.ndarray], planner_start: float, window: float = 20_000
+) -> dict[str, float]:
+    """The training AER of the first ``window`` env steps from ``planner_start`` and of the last
+    ``window`` env steps of the run, each the episode-weighted mean of its iterations with a
+    standard error that treats each iteration as a cluster of episodes (its rows hold means only),
+    and their difference in standard errors (the issue's "it learns" test: more than 3)."""
+    steps = cols["env_steps"].astype(float)
+    lifetime = np.maximum.accumulate(np.nan_to_num(cols["episodes"].astype(float), nan=0.0))
+    n_ep = np.diff(lifetime, prepend=0.0)
+    aer = cols["AER"].astype(float)
+    end = float(np.nanmax(steps)) if len(steps) else math.nan
+
+    def window_mean(lo: float, hi: float) -> tuple[float, float, float]:
+        sel = (steps > lo) & (steps <= hi) & ~np.isnan(aer) & (n_ep > 0)
+        w, x = n_ep[sel], aer[sel]
+        if w.sum() <= 0:
+            return math.nan, math.nan, 0.0
+        mean = float(np.sum(w * x) / np.sum(w))
+        se = float(math.sqrt(np.sum(w**2 * (x - mean) ** 2)) / np.sum(w)) if sel.sum() > 1 else math.nan
+        return mean, se, float(w.sum())
+
+    first = window_mean(planner_start, planner_start + window)
+    last = window_mean(max(end - window, planner_start), end)  # planned steps only
+    diff = last[0] - first[0]
+    se = math.hypot(first[1], last[1])
+    return {
+        "planner_start": float(planner_start),
+        "window": float(window),
+        "end": end,
+        "first_AER": first[0],
+        "first_se": first[1],
+        "first_episodes": first[2],
+        "last_AER": last[0],
+        "last_se": last[1],
+        "last_episodes": last[2],
+        "difference": diff,
+        "difference_se": se,
+        "z": diff / se if se > 0 else math.nan,
+        "overlap": float(end - window < planner_start + window),
+    }
+
+
+def learning_check_line(check: dict[str, float]) -> str:
+    c = check
+    text = (
+        f"Learning check (training AER, episode-weighted, SE over iterations): the first {c['window']:.0f} "
+        f"env steps after the planner's start ({c['planner_start']:.0f}) {c['first_AER']:.1f} ± "
+        f"{c['first_se']:.1f} ({c['first_episodes']:.0f} episodes), the last {c['window']:.0f} (to "
+        f"{c['end']:.0f}) {c['last_AER']:.1f} ± {c['last_se']:.1f} ({c['last_episodes']:.0f} episodes): "
+        f"difference {c['difference']:+.1f} ± {c['difference_se']:.1f} = {c['z']:.1f} standard errors"
+    )
+    if c["overlap"]:
+        text += " (the two windows overlap: the run is shorter than two windows after the planner's start)"
+    return text + ".\n"
+
+
+def _planner_start(run: Path, cols: dict[str, np.ndarray]) -> float | None:
+    """The run's ``training.planner_start_steps`` (config.json), else the first planned iteration."""
+    try:
+        method = json.loads((run / "config.json").read_text())["method"]
+        return float(method["training"]["planner_start_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    if "planned_frac" in cols:
+        planned = np.nan_to_num(cols["planned_frac"].astype(float)) > 0
+        if planned.any():
+            return float(cols["env_steps"][np.argmax(planned)])
+    return None
+
+
 def curve_markdown(rows: Sequence[dict[str, float]]) -> str:
     has_planned = any("planned" in r for r in rows)
     head = "| env steps | episodes | SR (%) | AER | AEC |" + (" planned |" if has_planned else "")
@@ -174,12 +247,22 @@ def _curves_main(argv: Sequence[str]) -> int:
     p.add_argument("run", help="the --out directory of `wmrmoe train`")
     p.add_argument("--bin-steps", type=int, default=5000, help="env steps per bin (default 5000)")
     p.add_argument("--plot", help="also write a PNG of the three curves here")
+    p.add_argument(
+        "--check-window",
+        type=float,
+        default=20_000,
+        help="env steps of the learning check's two windows (default 20000; 0: no check)",
+    )
     a = p.parse_args(argv)
     run = Path(a.run)
-    rows = learning_curve(_read_parquet(run / "results.parquet"), a.bin_steps)
+    cols = _read_parquet(run / "results.parquet")
+    rows = learning_curve(cols, a.bin_steps)
     if not rows:
         raise ReportError(f"{run}/results.parquet has no iterations yet.")
     md = curve_markdown(rows)
+    start = _planner_start(run, cols)
+    if a.check_window > 0 and start is not None and float(np.nanmax(cols["env_steps"])) > start:
+        md += "\n" + learning_check_line(learning_check(cols, start, a.check_window))
     (run / "curves.md").write_text(f"# Learning curve: {run}\n\n{md}")
     if a.plot:
         plot_curve(rows, Path(a.plot), f"WM-RMoE training episodes ({run})")
