@@ -228,7 +228,7 @@ def test_the_baselines_sweep_trains_and_evaluates_every_algo(tmp_path):
     proc = _cli("tune", path, "--smoke", "--out", out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cells = {r["cell"] for r in pq.read_table(out / "episodes.parquet").to_pylist()}
-    assert cells == {"algo=wmrmoe", "algo=sac", "algo=sac-lag"}
+    assert cells == {"algo=wmrmoe", "algo=safedreamer", "algo=sac", "algo=sac-lag"}
 
 
 def test_the_reference_benchmark_runs_and_writes_its_record(tmp_path):
@@ -273,3 +273,35 @@ def test_report_table_gives_a_sweeps_cells_over_training_seeds(tmp_path, capsys)
     (tmp_path / "empty" / "sweep.json").write_text("{}")
     assert main([str(tmp_path / "empty")]) == 2
     assert "not a readable sweep directory" in capsys.readouterr().err
+
+
+# -- safedreamer -------------------------------------------------------------------------------
+def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_the_actor_only(tmp_path):
+    import argparse
+
+    from wmrmoe_ray.training import add_parser, prepare_train
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    args = parser.parse_args(
+        ["train", "--algo", "safedreamer", "--stop-env-steps", "10", "--out", str(tmp_path / "p")]
+    )
+    planner = prepare_train(args)["method"].planner
+    assert planner.plain_cem and planner.use_rl_expert and planner.uniform_router
+    assert not planner.use_memory_expert and not planner.use_rule_expert
+    assert prepare_train(args)["method"].training.prefill_policy == "random"
+
+    out = tmp_path / "sd"
+    proc = _cli(
+        *("train", "--algo", "safedreamer", "--preset", "debug", *SMALL_ENV, "--quiet"),
+        *("--rollout-fragment-length", 20, "--stop-env-steps", 60, "--out", out),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((out / "config.json").read_text())["algo"] == "safedreamer"
+    assert torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)["algo"] == "safedreamer"
+    ev = _cli(
+        "eval", "--policy", out, "--density", "low", "--episodes", 1, "--workers", 1, "--out", tmp_path / "ev"
+    )
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    record = pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]
+    assert record["policy"] == "safedreamer:sd" and record["policy_w_rl"] == pytest.approx(1.0)

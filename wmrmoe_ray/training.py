@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.baselines.config import ALGOS
+from wmrmoe_ray.baselines.config import ALGOS, PLANNER_ALGOS, method_overlay
 from wmrmoe_ray.cli.common import (
     UsageError,
     add_assignments,
@@ -82,7 +82,7 @@ ALGO_COLUMNS: dict[str, dict[str, tuple[str, ...]]] = {
         "critic_loss": ("learners", "default_policy", "qf_loss"),
     },
 }
-ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["sac"]
+ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["sac"]  # (safedreamer reports the method's columns)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -96,8 +96,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--algo",
         default="wmrmoe",
         choices=ALGOS,
-        help="what to train: wmrmoe (the method, default) or a baseline (sac: RLlib's SAC; sac-lag: "
-        "SAC with a cost critic and a Lagrange multiplier on the episode cost); "
+        help="what to train: wmrmoe (the method, default) or a baseline (safedreamer: SafeDreamer's "
+        "OSRP-Lag on our world model, one-Gaussian constrained CEM seeded by the Lagrangian actor; sac: "
+        "RLlib's SAC; sac-lag: SAC with a cost critic and a Lagrange multiplier on the episode cost); "
         "--preset then gives the baseline's sizes and --method-set its keys (e.g. sac.actor_lr=1e-4)",
     )
     p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")
@@ -221,15 +222,15 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError(f"--seed {args.seed}: {exc}") from None
         overrides = deep_merge(overrides, {"training": {"seed": args.seed}})
     algo = getattr(args, "algo", "wmrmoe")
-    if algo != "wmrmoe" and args.safety_layer not in (None, "off"):
+    if algo not in PLANNER_ALGOS and args.safety_layer not in (None, "off"):
         raise UsageError(
             f"--safety-layer {args.safety_layer}: the rule safety layer wraps WM-RMoE's planner; "
             f"--algo {algo} has none. Drop --safety-layer, or train --algo wmrmoe."
         )
-    if args.safety_layer is not None and algo == "wmrmoe":
+    if args.safety_layer is not None and algo in PLANNER_ALGOS:
         overrides = deep_merge(overrides, {"safety": {"layer": args.safety_layer}})
-    if algo == "wmrmoe":
-        method = MethodConfig.from_preset(args.preset, overrides)
+    if algo in PLANNER_ALGOS:  # the method, or a baseline made of its parts (its overlay first)
+        method = MethodConfig.from_preset(args.preset, deep_merge(method_overlay(algo), overrides))
     else:
         from wmrmoe_ray.baselines.config import baseline_config
 
@@ -252,7 +253,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
                 f"--resume: {out} holds a run of --algo {saved_algo}, not {algo}; resume it with "
                 f"--algo {saved_algo}, or start a new --out."
             )
-        if algo == "wmrmoe":
+        if algo in PLANNER_ALGOS:
             saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         else:
             saved_method = saved["method"]
@@ -305,7 +306,7 @@ def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
     from wmrmoe_ray.envs import ENV_ID
 
     algo = getattr(args, "algo", "wmrmoe")
-    if algo != "wmrmoe":
+    if algo not in PLANNER_ALGOS:
         return _baseline_config(algo, method, env_cfg, args)
     from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
@@ -330,6 +331,7 @@ def build_config(method: Any, env_cfg: Any, args: argparse.Namespace) -> Any:
         .debugging(seed=method.training.seed, log_level="ERROR")
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
+    cfg.algo_name = algo  # named in the policy file: what wmrmoe eval labels the rows with
     return cfg
 
 

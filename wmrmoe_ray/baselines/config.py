@@ -22,8 +22,31 @@ from wmrmoe_ray.core.strict_config import (
     to_dict,
 )
 
-ALGOS = ("wmrmoe", "sac", "sac-lag")  # `wmrmoe train --algo`; wmrmoe is the method, the rest baselines
+# `wmrmoe train --algo`: wmrmoe is the method, the rest baselines
+ALGOS = ("wmrmoe", "safedreamer", "sac", "sac-lag")
 BASELINES = tuple(a for a in ALGOS if a != "wmrmoe")
+# trained by the method's own RLlib algorithm with a method config (a preset's, with an overlay)
+PLANNER_ALGOS = ("wmrmoe", "safedreamer")
+RLLIB_BASELINES = ("sac", "sac-lag")  # RLlib's SAC and its extension, with their own configs
+
+# SafeDreamer's OSRP-Lag (Huang et al. 2024) on our world model: a single-Gaussian constrained CEM
+# whose candidates come from the CEM Gaussian and the Lagrangian actor (the RL expert), with the
+# same feasible-elite selection and lowest-cost fallback; no router, no memory (GMM) expert, no
+# rule expert, and a uniform-random prefill (SafeDreamer has no rule policy to start from)
+SAFEDREAMER_OVERLAY: dict[str, dict[str, Any]] = {
+    "planner": {
+        "plain_cem": True,
+        "use_memory_expert": False,
+        "use_rule_expert": False,
+        "uniform_router": True,
+    },
+    "training": {"prefill_policy": "random"},
+}
+
+
+def method_overlay(algo: str) -> dict[str, Any]:
+    """The method-config overrides that make ``algo`` (one of :data:`PLANNER_ALGOS`) from a preset."""
+    return {"safedreamer": SAFEDREAMER_OVERLAY}.get(algo, {})
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from wmrmoe_ray.baselines.config import BASELINES, baseline_from_saved
+from wmrmoe_ray.baselines.config import RLLIB_BASELINES, baseline_from_saved
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
 from wmrmoe_ray.rllib.policy_file import (
@@ -99,7 +99,7 @@ class BaselinePolicy:
 
 def _is_baseline_checkpoint(path: str) -> bool:
     payload = checkpoint_payload(path)
-    return payload is not None and payload_algo(payload) in BASELINES
+    return payload is not None and payload_algo(payload) in RLLIB_BASELINES
 
 
 register_checkpoint_loader(_is_baseline_checkpoint, BaselinePolicy, BaselineBatchPolicy)

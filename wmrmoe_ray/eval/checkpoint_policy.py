@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wmrmoe_ray.baselines.config import PLANNER_ALGOS
 from wmrmoe_ray.core.experts import EXPERT_NAMES
 from wmrmoe_ray.envs.config import CMDPConfig
 from wmrmoe_ray.eval.policies import register_checkpoint_loader
@@ -193,14 +194,14 @@ class CheckpointPolicy:
 
 
 def _is_checkpoint(path: str) -> bool:
-    """A WM-RMoE checkpoint: a policy file that no baseline wrote (an unreadable one is taken, so
-    that loading it says what is wrong with it)."""
+    """A checkpoint of the method's algorithm (WM-RMoE, or a baseline made of its parts such as
+    ``safedreamer``); an unreadable one is taken, so that loading it says what is wrong with it."""
     if not is_preloaded(path) and not (
         os.path.isdir(path) and os.path.isfile(os.path.join(resolve_checkpoint_dir(path), POLICY_FILE))
     ):
         return False
     payload = checkpoint_payload(path)
-    return payload is None or payload_algo(payload) == "wmrmoe"
+    return payload is None or payload_algo(payload) in PLANNER_ALGOS
 
 
 register_checkpoint_loader(_is_checkpoint, CheckpointPolicy, CheckpointBatchPolicy)

@@ -117,6 +117,9 @@ class WMRMoEConfig(AlgorithmConfig):
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or WMRMoE)
         self.preset = "cpu"
+        self.algo_name = (
+            "wmrmoe"  # `wmrmoe train --algo` (safedreamer is this algorithm too), in the policy file
+        )
         self.method: dict[str, Any] = MethodConfig.from_preset("cpu").to_dict()
         self.overlap_sampling = False
         self.save_replay = False
@@ -479,7 +482,13 @@ class WMRMoE(Algorithm):
     def save_to_path(self, path: Any = None, *args: Any, **kwargs: Any) -> str:
         """RLlib's checkpoint plus ``wmrmoe_policy.pt`` (tensors only; what ``wmrmoe eval`` loads)."""
         path = super().save_to_path(path, *args, **kwargs)
-        save_policy(str(path), self.module_state(), self.config.method, dict(self.config.env_config))
+        save_policy(
+            str(path),
+            self.module_state(),
+            self.config.method,
+            dict(self.config.env_config),
+            algo=getattr(self.config, "algo_name", "wmrmoe"),
+        )
         return str(path)
 
     def module_state(self) -> dict[str, Any]:

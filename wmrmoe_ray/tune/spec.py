@@ -6,8 +6,9 @@ listed densities. ``kind: eval`` files evaluate given checkpoints instead of tra
 
 Cell parameters are dotted paths: ``planner.horizon`` (a :class:`MethodConfig` key),
 ``env.density`` (a :class:`CMDPConfig` key), ``ablation`` (a name from :data:`ABLATIONS`) or
-``algo`` (``wmrmoe``, the default, or a baseline of ``wmrmoe train --algo``: its cells take the
-baseline's config at the sweep's preset, and method keys other than ``training.seed`` are refused).
+``algo`` (``wmrmoe``, the default, or a baseline of ``wmrmoe train --algo``: ``safedreamer`` is the
+method's config with its overlay; ``sac`` and ``sac-lag`` take their own config at the sweep's
+preset, and method keys other than ``training.seed`` are refused for them).
 ``training.seed`` is the seed axis: tables report mean +- std over it.
 """
 
@@ -20,7 +21,7 @@ from typing import Any, Literal
 
 import yaml
 
-from wmrmoe_ray.baselines.config import ALGOS, baseline_config
+from wmrmoe_ray.baselines.config import ALGOS, PLANNER_ALGOS, baseline_config, method_overlay
 from wmrmoe_ray.core.config import MethodConfig
 from wmrmoe_ray.core.strict_config import ConfigError, check_range, deep_merge, from_mapping, to_dict
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor
@@ -179,12 +180,13 @@ def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[Any, CMDPConfig
     """The method (or the baseline's) and env configs of one cell (strict; raises ConfigError
     naming the key)."""
     algo = cell_algo(cell)
-    method = deep_merge({}, spec.method if algo == "wmrmoe" else {})
+    planner_algo = algo in PLANNER_ALGOS  # the method's config, with the algo's overlay first
+    method = deep_merge(method_overlay(algo), spec.method) if planner_algo else {}
     env = dict(spec.env)
     for key, value in cell.items():
         if key == ALGO_KEY:
             continue
-        if algo != "wmrmoe" and not key.startswith("env.") and key != SEED_KEY:
+        if not planner_algo and not key.startswith("env.") and key != SEED_KEY:
             raise ConfigError(
                 f"cell {cell_label(cell)!r}: {key} is a WM-RMoE setting; a baseline's cell takes "
                 f"only {SEED_KEY} and env.* keys."
@@ -195,7 +197,7 @@ def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[Any, CMDPConfig
             env[key[4:]] = value
         else:
             method = deep_merge(method, _nest(key, value))
-    if algo != "wmrmoe":
+    if not planner_algo:
         return baseline_config(algo, spec.preset, method), CMDPConfig.from_dict(env)
     return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
 

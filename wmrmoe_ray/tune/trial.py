@@ -14,6 +14,7 @@ from typing import Any
 
 from ray import tune
 
+from wmrmoe_ray.baselines.config import PLANNER_ALGOS
 from wmrmoe_ray.core.strict_config import from_mapping
 from wmrmoe_ray.tune.spec import cell_algo, cell_configs
 
@@ -51,7 +52,7 @@ def build_algo_config(method: Any, env_cfg: Any, runners: Any, algo: str = "wmrm
     from wmrmoe_ray.envs import ENV_ID
 
     custom = {runners.rollout_resource: 1} if runners.rollout_resource else {}
-    if algo != "wmrmoe":
+    if algo not in PLANNER_ALGOS:
         from wmrmoe_ray.baselines.build import baseline_algo_config
 
         return baseline_algo_config(
@@ -65,7 +66,7 @@ def build_algo_config(method: Any, env_cfg: Any, runners: Any, algo: str = "wmrm
         )
     from wmrmoe_ray.rllib.algorithm import WMRMoEConfig
 
-    return (
+    config = (
         WMRMoEConfig()
         .environment(ENV_ID, env_config=env_cfg.to_dict())
         .env_runners(
@@ -79,6 +80,8 @@ def build_algo_config(method: Any, env_cfg: Any, runners: Any, algo: str = "wmrm
         .debugging(seed=method.training.seed, log_level="ERROR")
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
+    config.algo_name = algo
+    return config
 
 
 def train_trial(config: dict[str, Any]) -> None:
