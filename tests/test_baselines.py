@@ -228,7 +228,7 @@ def test_the_baselines_sweep_trains_and_evaluates_every_algo(tmp_path):
     proc = _cli("tune", path, "--smoke", "--out", out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cells = {r["cell"] for r in pq.read_table(out / "episodes.parquet").to_pylist()}
-    assert cells == {"algo=wmrmoe", "algo=safedreamer", "algo=sac", "algo=sac-lag"}
+    assert cells == {"algo=wmrmoe", "algo=safedreamer", "algo=sac", "algo=sac-lag", "algo=cvpo"}
 
 
 def test_the_reference_benchmark_runs_and_writes_its_record(tmp_path):
@@ -305,3 +305,39 @@ def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_the_actor_only
     assert ev.returncode == 0, ev.stderr[-3000:]
     record = pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]
     assert record["policy"] == "safedreamer:sd" and record["policy_w_rl"] == pytest.approx(1.0)
+
+
+# -- cvpo --------------------------------------------------------------------------------------
+def test_cvpo_trains_within_its_bounds_and_its_checkpoint_evaluates(ray_local, tmp_path):
+    from wmrmoe_ray.baselines.sac_lag import BaselineCVPOConfig, cvpo_config
+    from wmrmoe_ray.envs import ENV_ID
+    from wmrmoe_ray.envs.config import CMDPConfig
+
+    cfg = baseline_config("cvpo", "debug", {"sac": {"learning_starts": 20}, "cvpo": {"cost_limit": 0.1}})
+    env = CMDPConfig.from_dict({"vehicles_count": 6, "duration": 3.0}).to_dict()
+    base = (
+        BaselineCVPOConfig()
+        .environment(ENV_ID, env_config=env)
+        .env_runners(num_env_runners=0, rollout_fragment_length=20)
+    )
+    algo = cvpo_config(cfg, base).build_algo()
+    try:
+        for _ in range(3):
+            learner = algo.train()["learners"]["default_policy"]
+            assert learner["estep_kl"] <= cfg.cvpo.e_kl * 1.02  # the E-step meets its bound
+            assert learner["cost_mean"] > 0 and np.isfinite(learner["cost_critic_loss"])
+            assert learner["alpha_mu"] >= 0 and learner["alpha_sigma"] >= 0
+        assert learner["qc_limit"] == pytest.approx(0.1 / 200 * (1 - 0.99**200) / 0.01)
+        out = tmp_path / "cvpo" / "checkpoint"
+        algo.save_to_path(str(out))
+    finally:
+        algo.stop()
+    policy = torch.load(out / "wmrmoe_policy.pt", weights_only=True)
+    assert policy["algo"] == "cvpo" and all(
+        k.startswith(("pi_encoder.", "pi.")) for k in policy["state_dict"]
+    )
+    ev = _cli(
+        "eval", "--policy", out, "--density", "low", "--episodes", 1, "--workers", 1, "--out", tmp_path / "ev"
+    )
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    assert pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]["policy"] == "cvpo:cvpo"

@@ -82,7 +82,7 @@ ALGO_COLUMNS: dict[str, dict[str, tuple[str, ...]]] = {
         "critic_loss": ("learners", "default_policy", "qf_loss"),
     },
 }
-ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["sac"]  # (safedreamer reports the method's columns)
+ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["cvpo"] = ALGO_COLUMNS["sac"]  # (safedreamer: the method's)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -98,7 +98,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         choices=ALGOS,
         help="what to train: wmrmoe (the method, default) or a baseline (safedreamer: SafeDreamer's "
         "OSRP-Lag on our world model, one-Gaussian constrained CEM seeded by the Lagrangian actor; sac: "
-        "RLlib's SAC; sac-lag: SAC with a cost critic and a Lagrange multiplier on the episode cost); "
+        "RLlib's SAC; sac-lag: SAC with a cost critic and a Lagrange multiplier on the episode cost; "
+        "cvpo: CVPO's E- and M-steps on SAC-Lag's critics); "
         "--preset then gives the baseline's sizes and --method-set its keys (e.g. sac.actor_lr=1e-4)",
     )
     p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")

@@ -22,10 +22,19 @@ def baseline_algo_config(
     """The RLlib config of baseline ``algo`` (``sac``, ``sac-lag``) with its settings ``cfg``, on
     the highway CMDP with ``env_config`` and the method's env-runner and learner placement."""
     from wmrmoe_ray.baselines.sac import BaselineSACConfig, sac_config
-    from wmrmoe_ray.baselines.sac_lag import BaselineSACLagConfig, sac_lag_config
+    from wmrmoe_ray.baselines.sac_lag import (
+        BaselineCVPOConfig,
+        BaselineSACLagConfig,
+        cvpo_config,
+        sac_lag_config,
+    )
     from wmrmoe_ray.envs import ENV_ID
 
-    builders = {"sac": (BaselineSACConfig, sac_config), "sac-lag": (BaselineSACLagConfig, sac_lag_config)}
+    builders = {
+        "sac": (BaselineSACConfig, sac_config),
+        "sac-lag": (BaselineSACLagConfig, sac_lag_config),
+        "cvpo": (BaselineCVPOConfig, cvpo_config),
+    }
     if algo not in builders:
         raise ValueError(f"--algo {algo}: no RLlib config for it; choose one of {', '.join(builders)}.")
     config_class, apply = builders[algo]

@@ -23,11 +23,11 @@ from wmrmoe_ray.core.strict_config import (
 )
 
 # `wmrmoe train --algo`: wmrmoe is the method, the rest baselines
-ALGOS = ("wmrmoe", "safedreamer", "sac", "sac-lag")
+ALGOS = ("wmrmoe", "safedreamer", "sac", "sac-lag", "cvpo")
 BASELINES = tuple(a for a in ALGOS if a != "wmrmoe")
 # trained by the method's own RLlib algorithm with a method config (a preset's, with an overlay)
 PLANNER_ALGOS = ("wmrmoe", "safedreamer")
-RLLIB_BASELINES = ("sac", "sac-lag")  # RLlib's SAC and its extension, with their own configs
+RLLIB_BASELINES = ("sac", "sac-lag", "cvpo")  # on RLlib's SAC learner, with their own configs
 
 # SafeDreamer's OSRP-Lag (Huang et al. 2024) on our world model: a single-Gaussian constrained CEM
 # whose candidates come from the CEM Gaussian and the Lagrangian actor (the RL expert), with the
@@ -161,7 +161,55 @@ class SACLagBaselineConfig:
         return to_dict(self)
 
 
-_CONFIGS: dict[str, type] = {"sac": SACBaselineConfig, "sac-lag": SACLagBaselineConfig}
+@dataclass(frozen=True)
+class CVPOSettings:
+    """CVPO's E-step and M-step (:mod:`wmrmoe_ray.baselines.cvpo`). Defaults after FSRL's CVPO
+    where it has one (its E-step KL 0.02 is raised here: one gradient step per batch, not five)."""
+
+    samples: int = 16  # K actions drawn from the old (target) policy per state for the E-step
+    e_kl: float = 0.1  # eps: KL(q || pi_old) bound of the E-step
+    m_kl_mu: float = 0.01  # eps_mu: the M-step's trust region on the mean
+    m_kl_sigma: float = 1e-4  # eps_sigma: on the standard deviation
+    alpha_lr: float = 100.0  # step of the trust-region multipliers per unit of KL over its bound
+    alpha_init: float = 10.0
+    # the episode cost limit (AEC's unit), turned into a cost-value limit for the E-step by
+    # qc_limit_from_episode_cost over episode_steps steps
+    cost_limit: float = 2.0
+    episode_steps: int = 200  # the env's 20 s at 10 Hz
+
+    def validate(self) -> None:
+        check_range("cvpo.samples", self.samples, 2, 1024)
+        for name in ("e_kl", "m_kl_mu", "m_kl_sigma", "alpha_lr"):
+            check_range(f"cvpo.{name}", getattr(self, name), 0.0, lo_open=True)
+        check_range("cvpo.alpha_init", self.alpha_init, 0.0)
+        check_range("cvpo.cost_limit", self.cost_limit, 0.0)
+        check_range("cvpo.episode_steps", self.episode_steps, 1)
+
+
+@dataclass(frozen=True)
+class CVPOBaselineConfig:
+    """``--algo cvpo``: the critics and replay of SAC-Lag's module, the policy by CVPO's two steps."""
+
+    sac: SACSettings = field(default_factory=SACSettings)
+    cvpo: CVPOSettings = field(default_factory=CVPOSettings)
+    training: BaselineTraining = field(default_factory=BaselineTraining)
+
+    def validate(self) -> None:
+        self.sac.validate()
+        self.cvpo.validate()
+        self.training.validate()
+        if self.sac.n_step != 1:
+            raise ConfigError(f"sac.n_step={self.sac.n_step}: cvpo learns from one-step transitions; set 1.")
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+_CONFIGS: dict[str, type] = {
+    "sac": SACBaselineConfig,
+    "sac-lag": SACLagBaselineConfig,
+    "cvpo": CVPOBaselineConfig,
+}
 
 # sizes per preset; everything else is SACSettings' defaults (RLlib's and the SAC paper's)
 _PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -177,6 +225,7 @@ _PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     }
 }
 _PRESETS["sac-lag"] = _PRESETS["sac"]  # the same sizes; the multiplier's settings are its own
+_PRESETS["cvpo"] = {**_PRESETS["sac"], "debug": {**_PRESETS["sac"]["debug"], "cvpo": {"samples": 4}}}
 
 
 def baseline_config(algo: str, preset: str, overrides: Mapping[str, Any] | None = None) -> Any:

@@ -23,17 +23,23 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from ray.rllib.algorithms.sac.sac_learner import ACTION_DIST_INPUTS_NEXT
+from ray.rllib.algorithms.sac.sac_learner import ACTION_DIST_INPUTS_NEXT, QF_PREDS, QF_TWIN_PREDS
 from ray.rllib.algorithms.sac.torch.default_sac_torch_rl_module import DefaultSACTorchRLModule
 from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.connectors.learner import AddNextObservationsFromEpisodesToTrainBatch
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.utils import make_target_network
+from ray.rllib.core.models.base import ENCODER_OUT
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.replay_buffers.prioritized_episode_buffer import PrioritizedEpisodeReplayBuffer
 
-from wmrmoe_ray.baselines.config import LagrangeSettings, SACLagBaselineConfig
+from wmrmoe_ray.baselines.config import (
+    CVPOBaselineConfig,
+    CVPOSettings,
+    LagrangeSettings,
+    SACLagBaselineConfig,
+)
 from wmrmoe_ray.baselines.lagrange import PIDLagrange
 from wmrmoe_ray.baselines.sac import BaselineSAC, BaselineSACConfig, sac_config
 from wmrmoe_ray.core.strict_config import from_mapping
@@ -237,3 +243,172 @@ class BaselineSACLag(BaselineSAC):
         if "wmrmoe_lagrange" in state:
             self.lagrange.load_state_dict(state["wmrmoe_lagrange"])
             self._send_lambda()
+
+
+# -- CVPO on the same module and replay ----------------------------------------------------------
+class CVPOTorchRLModule(SACLagTorchRLModule):
+    """SAC-Lag's module plus a Polyak target of the policy: CVPO's ``pi_old``, from which the
+    E-step samples and around which the M-step's trust region lies."""
+
+    def make_target_networks(self) -> None:
+        super().make_target_networks()
+        self.target_pi_encoder = make_target_network(self.pi_encoder)
+        self.target_pi = make_target_network(self.pi)
+
+    def get_non_inference_attributes(self) -> list[str]:
+        return [*super().get_non_inference_attributes(), "target_pi", "target_pi_encoder"]
+
+    def get_target_network_pairs(self) -> list[tuple[Any, Any]]:
+        return [
+            *super().get_target_network_pairs(),
+            (self.pi_encoder, self.target_pi_encoder),
+            (self.pi, self.target_pi),
+        ]
+
+    def _forward_train_continuous(self, batch: dict[str, Any]) -> dict[str, Any]:
+        out = super()._forward_train_continuous(batch)
+        with torch.no_grad():
+            enc = self.target_pi_encoder({Columns.OBS: batch[Columns.OBS]})
+            out["pi_old_inputs"] = self.target_pi(enc[ENCODER_OUT])
+        return out
+
+
+def _gaussian(inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pre-squash Gaussian's mean and std of RLlib's squashed Gaussian inputs (its own clamp)."""
+    from ray.rllib.utils.numpy import MAX_LOG_NN_OUTPUT, MIN_LOG_NN_OUTPUT
+
+    loc, log_std = inputs.chunk(2, dim=-1)
+    return loc, torch.clamp(log_std, MIN_LOG_NN_OUTPUT, MAX_LOG_NN_OUTPUT).exp()
+
+
+class CVPOTorchLearner(SACTorchLearner):
+    """Critics as SAC-Lag's (the reward target without SAC's entropy term), the policy by CVPO's
+    E-step and M-step (:mod:`wmrmoe_ray.baselines.cvpo`); no temperature."""
+
+    def build(self) -> None:
+        super().build()
+        from wmrmoe_ray.baselines.cvpo import qc_limit_from_episode_cost
+
+        s = from_mapping(CVPOSettings, self.config.cvpo)
+        self.cvpo = s
+        self.qc_limit = qc_limit_from_episode_cost(s.cost_limit, self.config.gamma, s.episode_steps)
+        self.eta, self.lam = 1.0, 0.0  # the E-step dual's last solution (its warm start)
+        self.alpha_mu = self.alpha_sigma = float(s.alpha_init)
+
+    def configure_optimizers_for_module(self, module_id: Any, config: Any = None) -> None:
+        module = self._module[module_id]
+        groups = {
+            "qf": [*self.get_parameters(module.qf_encoder), *self.get_parameters(module.qf)],
+            "qf_twin": [*self.get_parameters(module.qf_twin_encoder), *self.get_parameters(module.qf_twin)],
+            "cf": [*self.get_parameters(module.cf_encoder), *self.get_parameters(module.cf)],
+            "policy": [*self.get_parameters(module.pi_encoder), *self.get_parameters(module.pi)],
+        }
+        for name, params in groups.items():
+            self.register_optimizer(
+                module_id=module_id,
+                optimizer_name=name,
+                optimizer=torch.optim.Adam(params, eps=1e-7),
+                params=params,
+                lr_or_lr_schedule=config.actor_lr if name == "policy" else config.critic_lr,
+            )
+
+    def compute_loss_for_module(
+        self, *, module_id: Any, config: Any, batch: dict[str, Any], fwd_out: Any
+    ) -> Any:
+        from wmrmoe_ray.baselines.cvpo import dual_step, e_step, m_step_loss
+
+        module = self._module[module_id].unwrapped()
+        s = self.cvpo
+        alive = 1.0 - batch[Columns.TERMINATEDS].float()
+        huber = torch.nn.HuberLoss(reduction="none", delta=1.0)
+        target = (
+            batch[Columns.REWARDS] + (config.gamma ** batch["n_step"]) * alive * fwd_out["q_target_next"]
+        ).detach()
+        qf_loss = torch.mean(batch["weights"] * huber(fwd_out[QF_PREDS], target))
+        qf_twin_loss = torch.mean(batch["weights"] * huber(fwd_out[QF_TWIN_PREDS], target))
+        cost_target = (batch[COST] + config.gamma * alive * fwd_out["qc_target_next"]).detach()
+        cf_loss = torch.mean(batch["weights"] * (fwd_out["qc_pred"] - cost_target) ** 2)
+
+        old_mu, old_std = _gaussian(fwd_out["pi_old_inputs"])
+        bounds = module.get_train_action_dist_cls().from_logits(fwd_out["pi_old_inputs"])
+        low, high = bounds.low, bounds.high  # the squashed Gaussian's action interval
+        obs = batch[Columns.OBS]
+        b, k = obs.shape[0], s.samples
+        with torch.no_grad():  # E-step: K actions of pi_old per state, valued by the critics
+            u = old_mu[:, None] + old_std[:, None] * torch.randn((b, k, old_mu.shape[-1]), device=obs.device)
+            actions = torch.clamp(((torch.tanh(u) + 1.0) / 2.0) * (high - low) + low, low, high)
+            flat = {Columns.OBS: obs.repeat_interleave(k, dim=0), Columns.ACTIONS: actions.reshape(b * k, -1)}
+            q_r = module.compute_q_values(flat).reshape(b, k)
+            q_c = module._qf_forward_train_helper(flat, module.cf_encoder, module.cf).reshape(b, k)
+        est = e_step(q_r, q_c, s.e_kl, self.qc_limit, eta0=self.eta, lam0=self.lam)
+        self.eta, self.lam = est.eta, est.lam
+        mu, std = _gaussian(fwd_out[Columns.ACTION_DIST_INPUTS])
+        policy_loss, kl_mu, kl_sigma = m_step_loss(
+            u, est.weights.to(u.dtype), mu, std, old_mu, old_std, self.alpha_mu, self.alpha_sigma
+        )
+        self.alpha_mu = dual_step(self.alpha_mu, float(kl_mu.detach()), s.m_kl_mu, s.alpha_lr)
+        self.alpha_sigma = dual_step(self.alpha_sigma, float(kl_sigma.detach()), s.m_kl_sigma, s.alpha_lr)
+        self._temp_losses.update(
+            {
+                (module_id, "qf_loss"): qf_loss,
+                (module_id, "qf_twin_loss"): qf_twin_loss,
+                (module_id, "cf_loss"): cf_loss,
+                (module_id, "policy_loss"): policy_loss,
+            }
+        )
+        self.metrics.log_dict(
+            {
+                "policy_loss": policy_loss,
+                "qf_loss": qf_loss,
+                "cost_critic_loss": cf_loss,
+                "estep_eta": est.eta,
+                "estep_lambda": est.lam,
+                "estep_kl": est.kl,
+                "estep_qc": est.expected_qc,
+                "qc_limit": self.qc_limit,
+                "mstep_kl_mu": kl_mu,
+                "mstep_kl_sigma": kl_sigma,
+                "alpha_mu": self.alpha_mu,
+                "alpha_sigma": self.alpha_sigma,
+                "cost_mean": torch.mean(batch[COST]),
+            },
+            key=module_id,
+            window=1,
+        )
+        return qf_loss + qf_twin_loss + cf_loss + policy_loss
+
+
+class BaselineCVPOConfig(BaselineSACLagConfig):
+    def __init__(self, algo_class: type | None = None) -> None:
+        super().__init__(algo_class=algo_class or BaselineCVPO)
+        self.algo_name = "cvpo"
+        self.cvpo: dict[str, Any] = {}
+
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        return RLModuleSpec(module_class=CVPOTorchRLModule)
+
+    def get_default_learner_class(self) -> type:
+        return CVPOTorchLearner
+
+
+def cvpo_config(cfg: CVPOBaselineConfig, config: BaselineCVPOConfig | None = None) -> Any:
+    config = sac_config(cfg, config if config is not None else BaselineCVPOConfig())  # type: ignore[arg-type]
+    rb = dict(config.replay_buffer_config)
+    rb["type"] = COST_BUFFER
+    config.training(replay_buffer_config=rb)
+    config.cvpo = dict(cfg.to_dict()["cvpo"])
+    return config
+
+
+class BaselineCVPO(BaselineSAC):
+    """CVPO: :class:`BaselineSAC`'s counters and policy file; its multipliers live in the learner."""
+
+    @classmethod
+    def get_default_config(cls) -> BaselineCVPOConfig:
+        return BaselineCVPOConfig()
+
+    def train(self) -> dict[str, Any]:
+        result = super().train()
+        learner = (result.get("learners") or {}).get("default_policy") or {}
+        result["wmrmoe/lambda"] = float(learner.get("estep_lambda", float("nan")))
+        return result
