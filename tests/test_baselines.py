@@ -228,7 +228,7 @@ def test_the_baselines_sweep_trains_and_evaluates_every_algo(tmp_path):
     proc = _cli("tune", path, "--smoke", "--out", out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cells = {r["cell"] for r in pq.read_table(out / "episodes.parquet").to_pylist()}
-    assert cells == {"algo=wmrmoe", "algo=safedreamer", "algo=sac", "algo=sac-lag", "algo=cvpo"}
+    assert cells == {f"algo={a}" for a in ("wmrmoe", "safedreamer", "dreamerv3", "sac", "sac-lag", "cvpo")}
 
 
 def test_the_reference_benchmark_runs_and_writes_its_record(tmp_path):
@@ -341,3 +341,74 @@ def test_cvpo_trains_within_its_bounds_and_its_checkpoint_evaluates(ray_local, t
     )
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]["policy"] == "cvpo:cvpo"
+
+
+# -- dreamerv3 ---------------------------------------------------------------------------------
+def test_dreamerv3_trains_checkpoints_and_its_recurrent_policy_evaluates(tmp_path):
+    out = tmp_path / "dv3"
+    proc = _cli(
+        *("train", "--algo", "dreamerv3", "--preset", "debug", *SMALL_ENV, "--quiet"),
+        *("--rollout-fragment-length", 20, "--stop-env-steps", 100, "--out", out),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    # training ratio 32 over B x T = 4 x 16 replayed steps: at most one update per 2 env steps
+    # (RLlib's DreamerV3 first fills its replay and then keeps to the ratio)
+    updates = [r["learner_updates"] for r in rows]
+    assert updates == sorted(updates) and 0 < updates[-1] <= rows[-1]["env_steps"] / 2
+    assert all(np.isfinite(r["wm_loss"]) for r in rows)
+    policy = torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)
+    assert policy["algo"] == "dreamerv3" and any(k.startswith("world_model.") for k in policy["state_dict"])
+    ev = _cli(
+        "eval", "--policy", out, "--density", "low", "--episodes", 1, "--workers", 1, "--out", tmp_path / "ev"
+    )
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    assert pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]["policy"] == "dreamerv3:dv3"
+
+
+def test_the_dreamer_policy_is_reproducible_per_episode_seed_and_carries_its_state(tmp_path):
+    from wmrmoe_ray.baselines.config import baseline_config
+    from wmrmoe_ray.baselines.dreamer import module_spec
+    from wmrmoe_ray.baselines.policy import BaselineBatchPolicy
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.rllib.policy_file import save_policy
+
+    cfg = baseline_config("dreamerv3", "debug")
+    torch.manual_seed(0)
+    module = module_spec(cfg, 30, 2).build()
+    save_policy(str(tmp_path), module.state_dict(), cfg.to_dict(), CMDPConfig().to_dict(), algo="dreamerv3")
+    policy = BaselineBatchPolicy(str(tmp_path), CMDPConfig(), {})
+    obs = np.random.default_rng(0).normal(size=(4, 2, 30)).astype(np.float32)
+
+    def run(seed):
+        policy.reset(seeds=[seed, seed + 1], infos=[{}, {}])
+        return np.stack([policy.act(obs[t], np.ones(2, bool)) for t in range(4)])
+
+    first = run(7)
+    assert np.array_equal(first, run(7)) and not np.array_equal(first, run(8))
+    assert np.all(np.abs(first) <= 1.0) and first.shape == (4, 2, 2)
+
+
+@pytest.mark.slow
+def test_dreamerv3_world_model_loss_falls_on_our_env(ray_local):
+    """RLlib's DreamerV3 at the debug size learns a model of the highway CMDP: its world-model
+    loss over the last iterations is below that of the first (about 2 min)."""
+    from wmrmoe_ray.baselines.build import baseline_algo_config
+    from wmrmoe_ray.envs.config import CMDPConfig
+
+    env = CMDPConfig.from_dict({"vehicles_count": 6, "duration": 3.0}).to_dict()
+    config = baseline_algo_config(
+        "dreamerv3",
+        baseline_config("dreamerv3", "debug"),
+        env,
+        num_env_runners=0,
+        num_envs_per_runner=1,
+        rollout_fragment_length=20,
+    )
+    algo = config.build_algo()
+    try:
+        losses = [algo.train()["learners"]["default_policy"]["WORLD_MODEL_L_total"] for _ in range(30)]
+    finally:
+        algo.stop()
+    print("world-model loss per iteration:", [round(x, 2) for x in losses])
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]) - 1.0

@@ -83,6 +83,11 @@ ALGO_COLUMNS: dict[str, dict[str, tuple[str, ...]]] = {
     },
 }
 ALGO_COLUMNS["sac-lag"] = ALGO_COLUMNS["cvpo"] = ALGO_COLUMNS["sac"]  # (safedreamer: the method's)
+ALGO_COLUMNS["dreamerv3"] = {
+    "wm_loss": ("learners", "default_policy", "WORLD_MODEL_L_total"),
+    "actor_loss": ("learners", "default_policy", "ACTOR_L_total"),
+    "critic_loss": ("learners", "default_policy", "CRITIC_L_total"),
+}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -99,7 +104,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="what to train: wmrmoe (the method, default) or a baseline (safedreamer: SafeDreamer's "
         "OSRP-Lag on our world model, one-Gaussian constrained CEM seeded by the Lagrangian actor; sac: "
         "RLlib's SAC; sac-lag: SAC with a cost critic and a Lagrange multiplier on the episode cost; "
-        "cvpo: CVPO's E- and M-steps on SAC-Lag's critics); "
+        "cvpo: CVPO's E- and M-steps on SAC-Lag's critics; dreamerv3: RLlib's DreamerV3); "
         "--preset then gives the baseline's sizes and --method-set its keys (e.g. sac.actor_lr=1e-4)",
     )
     p.add_argument("--preset", default="cpu", help="debug | cpu | paper (default: cpu)")

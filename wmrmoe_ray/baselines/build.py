@@ -21,6 +21,7 @@ def baseline_algo_config(
 ) -> Any:
     """The RLlib config of baseline ``algo`` (``sac``, ``sac-lag``) with its settings ``cfg``, on
     the highway CMDP with ``env_config`` and the method's env-runner and learner placement."""
+    from wmrmoe_ray.baselines.dreamer import BaselineDreamerV3Config, dreamer_rllib_config
     from wmrmoe_ray.baselines.sac import BaselineSACConfig, sac_config
     from wmrmoe_ray.baselines.sac_lag import (
         BaselineCVPOConfig,
@@ -31,6 +32,7 @@ def baseline_algo_config(
     from wmrmoe_ray.envs import ENV_ID
 
     builders = {
+        "dreamerv3": (BaselineDreamerV3Config, dreamer_rllib_config),
         "sac": (BaselineSACConfig, sac_config),
         "sac-lag": (BaselineSACLagConfig, sac_lag_config),
         "cvpo": (BaselineCVPOConfig, cvpo_config),
@@ -52,5 +54,6 @@ def baseline_algo_config(
     )
     config = apply(cfg, config)
     config.store_buffer_in_checkpoints = bool(save_replay)
+    config.save_replay = bool(save_replay)  # DreamerV3 keeps its replay outside RLlib's option
     config.learner_threads = learner_threads
     return config

@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from wmrmoe_ray.core.strict_config import (
     ConfigError,
@@ -23,11 +23,11 @@ from wmrmoe_ray.core.strict_config import (
 )
 
 # `wmrmoe train --algo`: wmrmoe is the method, the rest baselines
-ALGOS = ("wmrmoe", "safedreamer", "sac", "sac-lag", "cvpo")
+ALGOS = ("wmrmoe", "safedreamer", "sac", "sac-lag", "cvpo", "dreamerv3")
 BASELINES = tuple(a for a in ALGOS if a != "wmrmoe")
 # trained by the method's own RLlib algorithm with a method config (a preset's, with an overlay)
 PLANNER_ALGOS = ("wmrmoe", "safedreamer")
-RLLIB_BASELINES = ("sac", "sac-lag", "cvpo")  # on RLlib's SAC learner, with their own configs
+RLLIB_BASELINES = ("sac", "sac-lag", "cvpo", "dreamerv3")  # RLlib's algorithms, with their own configs
 
 # SafeDreamer's OSRP-Lag (Huang et al. 2024) on our world model: a single-Gaussian constrained CEM
 # whose candidates come from the CEM Gaussian and the Lagrangian actor (the RL expert), with the
@@ -205,7 +205,40 @@ class CVPOBaselineConfig:
         return to_dict(self)
 
 
+@dataclass(frozen=True)
+class DreamerV3Settings:
+    """RLlib's DreamerV3 (torch), configured: these keys map onto ``DreamerV3Config.training``;
+    RLlib's defaults are kept for the rest (its learning rates, gamma 0.997, the imagination
+    horizon 15, its replay)."""
+
+    model_size: Literal["nano", "micro", "mini", "XXS", "XS", "S", "M", "L", "XL"] = "XS"
+    training_ratio: float = 1024.0  # replayed steps (B x T per update) per sampled env step
+    batch_size_B: int = 16
+    batch_length_T: int = 64
+
+    def validate(self) -> None:
+        check_range("dreamerv3.training_ratio", self.training_ratio, 0.0, lo_open=True)
+        check_range("dreamerv3.batch_size_B", self.batch_size_B, 1)
+        check_range("dreamerv3.batch_length_T", self.batch_length_T, 2)
+
+
+@dataclass(frozen=True)
+class DreamerV3BaselineConfig:
+    """``--algo dreamerv3``."""
+
+    dreamerv3: DreamerV3Settings = field(default_factory=DreamerV3Settings)
+    training: BaselineTraining = field(default_factory=BaselineTraining)
+
+    def validate(self) -> None:
+        self.dreamerv3.validate()
+        self.training.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
 _CONFIGS: dict[str, type] = {
+    "dreamerv3": DreamerV3BaselineConfig,
     "sac": SACBaselineConfig,
     "sac-lag": SACLagBaselineConfig,
     "cvpo": CVPOBaselineConfig,
@@ -225,6 +258,14 @@ _PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     }
 }
 _PRESETS["sac-lag"] = _PRESETS["sac"]  # the same sizes; the multiplier's settings are its own
+_PRESETS["dreamerv3"] = {
+    "debug": {
+        "dreamerv3": {"model_size": "nano", "training_ratio": 32, "batch_size_B": 4, "batch_length_T": 16}
+    },
+    # not timed yet at the main command's budget: about 3 400 updates of B x T = 1 024 steps
+    "cpu": {"dreamerv3": {"model_size": "micro", "training_ratio": 32}},
+    "paper": {},  # DreamerV3's XS at its default training ratio 1 024
+}
 _PRESETS["cvpo"] = {**_PRESETS["sac"], "debug": {**_PRESETS["sac"]["debug"], "cvpo": {"samples": 4}}}
 
 

@@ -50,6 +50,13 @@ class BaselineBatchPolicy:
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.algo = payload_algo(payload)
+        self._dreamer = None
+        if self.algo == "dreamerv3":  # a recurrent world-model policy (baselines/dreamer.py)
+            from wmrmoe_ray.baselines.dreamer import DreamerBatchPolicy
+
+            self._dreamer = DreamerBatchPolicy(payload)
+            self.env_config = dict(payload.get("env_config") or {})
+            return
         self.cfg = baseline_from_saved(self.algo, payload["method"])
         self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})
         state = payload["state_dict"]
@@ -64,9 +71,12 @@ class BaselineBatchPolicy:
         self._dist = self.module.get_inference_action_dist_cls()
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
-        pass
+        if self._dreamer is not None:
+            self._dreamer.reset(seeds=seeds, infos=infos)
 
     def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
+        if self._dreamer is not None:
+            return self._dreamer.act(obs, live)
         with torch.no_grad():
             out = self.module.forward_inference(
                 {"obs": torch.as_tensor(np.asarray(obs), dtype=torch.float32)}
@@ -88,7 +98,7 @@ class BaselinePolicy:
         self._batch = BaselineBatchPolicy(path, env_cfg, options)
 
     def reset(self, *, seed: int, info: dict[str, Any]) -> None:
-        pass
+        self._batch.reset(seeds=[seed], infos=[info])
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return self._batch.act(np.asarray(obs)[None], np.ones(1, dtype=bool))[0]
