@@ -153,3 +153,30 @@ def test_the_learning_check_compares_the_first_and_last_planned_windows(tmp_path
     assert c["z"] == pytest.approx(20.0 / math.hypot(c["first_se"], c["last_se"]))
     short = learning_check(cols, planner_start=70_000, window=20_000)  # the last window stays planned
     assert short["overlap"] and short["last_AER"] == pytest.approx(np.average(aer[steps > 80_000]))
+
+
+def test_a_sweeps_curves_are_per_cell_means_and_stds_over_seeds(tmp_path):
+    from wmrmoe_ray.report.curves import curves_main, sweep_curves
+
+    sweep = tmp_path / "sweep"
+    (sweep / "tune" / "baselines").mkdir(parents=True)
+    (sweep / "sweep.json").write_text(json.dumps({"spec": {"name": "baselines"}}))
+    for seed, aer in ((0, 10.0), (1, 30.0)):
+        trial = sweep / "tune" / "baselines" / f"trial_{seed}"
+        trial.mkdir()
+        (trial / "params.json").write_text(json.dumps({"cell": {"algo": "sac", "training.seed": seed}}))
+        rows = [
+            {"env_steps": 100.0 * (i + 1), "episodes": 2.0 * (i + 1), "SR": 50.0, "AER": aer + i, "AEC": 1.0}
+            for i in range(4)
+        ]
+        (trial / "result.json").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    curves = sweep_curves(sweep, bin_steps=200)
+    (first, second) = curves["algo=sac"]
+    assert (
+        first["seeds"] == 2
+        and first["AER"] == pytest.approx(20.5)
+        and first["AER_std"] == pytest.approx(10.0)
+    )
+    assert second["AER"] == pytest.approx(22.5) and second["SR_std"] == 0.0
+    assert curves_main([str(sweep), "--bin-steps", "200", "--plot", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 0 and "### algo=sac" in (sweep / "curves.md").read_text()

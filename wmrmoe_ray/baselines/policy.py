@@ -46,7 +46,8 @@ class BaselineBatchPolicy:
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         if options:
             raise ValueError(
-                f"baseline checkpoints take no --policy-option (they have no planner), got {sorted(options)}"
+                f"baseline checkpoints (sac, sac-lag, cvpo, dreamerv3) take no --policy-option and no "
+                f"--safety-layer (they have no planner), got {sorted(options)}; drop them"
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.algo = payload_algo(payload)

@@ -9,7 +9,10 @@ of the share of their steps that the planner acted (the rest are the prefill pol
 phases are visible in the table. Below it, the learning check of the issue "The paper's method
 drives by itself" (acceptance 3): the training AER of the first ``--check-window`` env steps after
 the planner's start against the last ``--check-window`` planned env steps, with its standard error.
-Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table.
+Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table. Given a sweep
+directory (``wmrmoe tune --out``), one table per cell (e.g. ``algo=sac``) with each bin's mean ± std
+over the cell's training seeds, from the rows each trial reported to Tune, and a plot with one line
+per cell (the baselines' learning-curve figure).
 
 ``wmrmoe report compare EVAL_DIR... [--out FILE]``: one table, the paper's layout, of several
 ``wmrmoe eval`` outputs, each recomputed from its ``episodes.parquet`` (same harness, same seeds:
@@ -242,9 +245,97 @@ def plot_curve(rows: Sequence[dict[str, float]], path: Path, title: str) -> None
     plt.close(fig)
 
 
+def sweep_trial_rows(sweep: Path) -> list[tuple[str, int, dict[str, np.ndarray]]]:
+    """``(cell label, training seed, columns)`` of each trial of a sweep directory, from the rows
+    its trial reported to Tune (``tune/<name>/<trial>/result.json``, one JSON object per iteration)."""
+    from wmrmoe_ray.tune.spec import SEED_KEY, cell_label
+
+    name = json.loads((sweep / "sweep.json").read_text())["spec"]["name"]
+    out = []
+    for trial in sorted((sweep / "tune" / name).glob("*/result.json")):
+        params = json.loads((trial.parent / "params.json").read_text())
+        cell = dict(params.get("cell") or {})
+        rows = [json.loads(line) for line in trial.read_text().splitlines() if line.strip()]
+        if not rows:
+            continue
+        keys = ("env_steps", "episodes", *CURVE_METRICS)
+        cols = {k: np.array([float(r.get(k, math.nan)) for r in rows]) for k in keys}
+        out.append((cell_label(cell), int(cell.get(SEED_KEY, 0)), cols))
+    if not out:
+        raise ReportError(f"{sweep}: no trial has reported yet (tune/{name}/*/result.json).")
+    return out
+
+
+def sweep_curves(sweep: Path, bin_steps: int) -> dict[str, list[dict[str, float]]]:
+    """Per cell: per bin of ``bin_steps`` env steps, each metric's mean and std over the cell's
+    training seeds (each seed's bin an episode-weighted mean, :func:`learning_curve`)."""
+    by_cell: dict[str, list[list[dict[str, float]]]] = {}
+    for cell, _seed, cols in sweep_trial_rows(sweep):
+        by_cell.setdefault(cell, []).append(learning_curve(cols, bin_steps))
+    out: dict[str, list[dict[str, float]]] = {}
+    for cell, curves in by_cell.items():
+        bins: dict[float, list[dict[str, float]]] = {}
+        for curve in curves:
+            for row in curve:
+                bins.setdefault(row["env_steps_from"], []).append(row)
+        rows = []
+        for start in sorted(bins):
+            group = bins[start]
+            row = {
+                "env_steps_from": start,
+                "env_steps_to": max(r["env_steps_to"] for r in group),
+                "seeds": len(group),
+            }
+            for m in CURVE_METRICS:
+                v = np.array([r[m] for r in group if not math.isnan(r[m])])
+                row[m] = float(v.mean()) if len(v) else math.nan
+                row[f"{m}_std"] = float(v.std()) if len(v) else math.nan
+            rows.append(row)
+        out[cell] = rows
+    return out
+
+
+def sweep_curves_markdown(curves: dict[str, list[dict[str, float]]]) -> str:
+    out = []
+    for cell, rows in curves.items():
+        out += [f"### {cell}", "", "| env steps | seeds | SR (%) | AER | AEC |", "|---|---|---|---|---|"]
+        for r in rows:
+            cells = " | ".join(f"{r[m]:.1f} ± {r[m + '_std']:.1f}" for m in CURVE_METRICS)
+            out.append(f"| {r['env_steps_from']:.0f}-{r['env_steps_to']:.0f} | {r['seeds']} | {cells} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot_sweep_curves(curves: dict[str, list[dict[str, float]]], path: Path, title: str) -> None:
+    """SR, AER and AEC against env steps, one line per cell, shaded ± std over its seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    for k, (cell, rows) in enumerate(curves.items()):
+        x = np.array([0.5 * (r["env_steps_from"] + r["env_steps_to"]) for r in rows])
+        for ax, m in zip(axes, CURVE_METRICS, strict=True):
+            y = np.array([r[m] for r in rows])
+            sd = np.array([r[f"{m}_std"] for r in rows])
+            ax.plot(x, y, color=f"C{k}", label=cell, marker="o", ms=2)
+            ax.fill_between(x, y - sd, y + sd, color=f"C{k}", alpha=0.2)
+    for ax, label in zip(axes, ("SR (%)", "AER", "AEC"), strict=True):
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _curves_main(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(prog="wmrmoe report curves", description=__doc__.split("\n\n")[1])
-    p.add_argument("run", help="the --out directory of `wmrmoe train`")
+    p.add_argument("run", help="the --out directory of `wmrmoe train`, or of `wmrmoe tune` (a sweep)")
     p.add_argument("--bin-steps", type=int, default=5000, help="env steps per bin (default 5000)")
     p.add_argument("--plot", help="also write a PNG of the three curves here")
     p.add_argument(
@@ -255,6 +346,16 @@ def _curves_main(argv: Sequence[str]) -> int:
     )
     a = p.parse_args(argv)
     run = Path(a.run)
+    if (run / "sweep.json").is_file():  # a sweep: per cell, mean ± std over its training seeds
+        if a.bin_steps < 1:
+            raise ReportError(f"--bin-steps must be >= 1 (got {a.bin_steps}).")
+        curves = sweep_curves(run, a.bin_steps)
+        md = sweep_curves_markdown(curves)
+        (run / "curves.md").write_text(f"# Learning curves: {run} (mean ± std over training seeds)\n\n{md}")
+        if a.plot:
+            plot_sweep_curves(curves, Path(a.plot), f"training episodes per cell, ± std over seeds ({run})")
+        print(md, end="")
+        return 0
     cols = _read_parquet(run / "results.parquet")
     rows = learning_curve(cols, a.bin_steps)
     if not rows:
