@@ -410,5 +410,5 @@ def test_dreamerv3_world_model_loss_falls_on_our_env(ray_local):
         losses = [algo.train()["learners"]["default_policy"]["WORLD_MODEL_L_total"] for _ in range(30)]
     finally:
         algo.stop()
-    print("world-model loss per iteration:", [round(x, 2) for x in losses])
+    print("world-model loss per iteration:", [round(float(x), 2) for x in losses])
     assert np.mean(losses[-5:]) < np.mean(losses[:5]) - 1.0
