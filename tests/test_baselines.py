@@ -53,6 +53,7 @@ def test_sac_trains_checkpoints_resumes_and_evaluates(tmp_path):
     # resume continues the counters; another --algo or config is refused before Ray starts
     again = _train(out, "--method-set", "sac.learning_starts=40", "--resume", stop=last["env_steps"] + 80)
     assert again.returncode == 0, again.stderr[-3000:]
+    assert "holds no replay" not in again.stderr  # the replay came back with the checkpoint
     rows2 = pq.read_table(out / "results.parquet").to_pylist()
     assert rows2[: len(rows)] == rows and rows2[-1]["iteration"] == len(rows2)
     assert rows2[-1]["learner_updates"] == pytest.approx(0.25 * rows2[-1]["env_steps"], rel=0.05)

@@ -85,7 +85,7 @@ class BaselineSAC(SAC):
             torch.set_num_threads(int(threads))
         super().setup(config)
         self.progress = None  # wmrmoe train sets a printer; SAC has no long phase to report
-        self.replay_restored = True  # RLlib restores its replay with the checkpoint
+        self.replay_restored = False  # set_state: the checkpoint held the replay
 
     @property
     def _env_steps(self) -> int:
@@ -99,6 +99,10 @@ class BaselineSAC(SAC):
             learner.get("num_module_steps_trained_lifetime", 0.0) / self.config.train_batch_size_per_learner
         )
         return result
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        self.replay_restored = "local_replay_buffer" in state  # saved unless --no-save-replay
 
     def policy_state(self) -> dict[str, Any]:
         """The policy network's tensors (the learner's module, inference part only)."""
