@@ -4,7 +4,7 @@ What this adds to RLlib's ``SAC``: the env-step count and learner-update count a
 ``wmrmoe/env_steps`` and ``wmrmoe/learner_updates`` in each result (what ``wmrmoe train`` writes
 to ``results.parquet``), the episode metrics of the method's runs (``env/success``,
 ``env/cost``, ... from :class:`WMRMoECallbacks`), the replay in
-the checkpoint (``store_buffer_in_checkpoints``), and ``wmrmoe_policy.pt`` beside each checkpoint:
+the checkpoint (RLlib's new-stack checkpoints hold none), and ``wmrmoe_policy.pt`` beside each checkpoint:
 the policy network's tensors with the config as plain data, which ``wmrmoe eval --policy`` loads
 without unpickling anything (:mod:`wmrmoe_ray.baselines.policy`).
 """
@@ -100,9 +100,19 @@ class BaselineSAC(SAC):
         )
         return result
 
+    # RLlib's new-stack checkpoints hold no replay (its store_buffer_in_checkpoints is the old
+    # stack's): the replay goes into our part of the state unless --no-save-replay
+    def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        state = super().get_state(*args, **kwargs)
+        if getattr(self.config, "store_buffer_in_checkpoints", True) and self.local_replay_buffer is not None:
+            state["wmrmoe_replay"] = self.local_replay_buffer.get_state()
+        return state
+
     def set_state(self, state: dict[str, Any]) -> None:
         super().set_state(state)
-        self.replay_restored = "local_replay_buffer" in state  # saved unless --no-save-replay
+        self.replay_restored = "wmrmoe_replay" in state
+        if self.replay_restored:
+            self.local_replay_buffer.set_state(state["wmrmoe_replay"])
 
     def policy_state(self) -> dict[str, Any]:
         """The policy network's tensors (the learner's module, inference part only)."""
