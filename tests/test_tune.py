@@ -4,6 +4,7 @@ import pathlib
 
 import pytest
 
+from wmrmoe_ray.baselines.config import RLLIB_BASELINES
 from wmrmoe_ray.core.strict_config import ConfigError
 from wmrmoe_ray.tune.spec import ABLATIONS, cell_configs, load_spec
 
@@ -35,8 +36,11 @@ def test_every_sweep_file_loads_validates_and_builds(path, smoke, tmp_path):
                     assert getattr(getattr(method, section), name) == pytest.approx(value)
             if "ablation" in cell and cell["ablation"] == "no_rule_expert":
                 assert not method.planner.use_rule_expert
-            if cell.get("algo", "wmrmoe") != "wmrmoe":  # a baseline's config, at the sweep's preset
+            algo = cell.get("algo", "wmrmoe")
+            if algo in RLLIB_BASELINES:  # a baseline's own config, at the sweep's preset
                 assert type(method).__name__.endswith("BaselineConfig")
+            elif algo == "safedreamer":  # the method's config with its overlay
+                assert method.planner.plain_cem and not method.planner.use_rule_expert
     else:
         assert spec.checkpoints
     if smoke:
