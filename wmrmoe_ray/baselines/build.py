@@ -53,7 +53,6 @@ def baseline_algo_config(
         .learners(num_learners=0, num_gpus_per_learner=learner_gpus)
     )
     config = apply(cfg, config)
-    config.store_buffer_in_checkpoints = bool(save_replay)
-    config.save_replay = bool(save_replay)  # DreamerV3 keeps its replay outside RLlib's option
+    config.save_replay = bool(save_replay)  # the replay in the checkpoint (HarnessAlgorithm)
     config.learner_threads = learner_threads
     return config

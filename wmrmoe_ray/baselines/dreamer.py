@@ -15,11 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 from ray.rllib.algorithms.dreamerv3 import DreamerV3, DreamerV3Config
-from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from wmrmoe_ray.baselines.config import DreamerV3BaselineConfig
+from wmrmoe_ray.baselines.harness import HarnessAlgorithm
 from wmrmoe_ray.rllib.callbacks import WMRMoECallbacks
-from wmrmoe_ray.rllib.policy_file import save_policy
 
 
 class BaselineDreamerV3Config(DreamerV3Config):
@@ -67,49 +66,22 @@ def module_spec(cfg: DreamerV3BaselineConfig, obs_dim: int, act_dim: int) -> Any
     return config.get_rl_module_spec()
 
 
-class BaselineDreamerV3(DreamerV3):
+class BaselineDreamerV3(HarnessAlgorithm, DreamerV3):
+    """RLlib's DreamerV3 plus the counters, its replay in the checkpoint and the policy file (the
+    whole module: the world model is the policy's state)."""
+
     @classmethod
     def get_default_config(cls) -> BaselineDreamerV3Config:
         return BaselineDreamerV3Config()
 
-    def setup(self, config: Any) -> None:
-        threads = getattr(config, "learner_threads", None)
-        if threads and config.num_learners == 0:
-            torch.set_num_threads(int(threads))
-        super().setup(config)
-        self.progress = None
-        self.replay_restored = False  # set_state: the checkpoint held the replay
-
-    @property
-    def _env_steps(self) -> int:
-        return int(self.metrics.peek((ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0))
+    def replay(self) -> Any:
+        return self.replay_buffer
 
     def train(self) -> dict[str, Any]:
         result = super().train()
         result["wmrmoe/env_steps"] = self._env_steps
         result["wmrmoe/learner_updates"] = float(result.get("num_grad_updates_lifetime", 0.0))
         return result
-
-    def save_to_path(self, path: Any = None, *args: Any, **kwargs: Any) -> str:
-        path = super().save_to_path(path, *args, **kwargs)
-        state = self.learner_group.get_state(components="learner/rl_module/default_policy")
-        module = state["learner"]["rl_module"]["default_policy"]
-        save_policy(
-            str(path), module, dict(self.config.baseline), dict(self.config.env_config), algo="dreamerv3"
-        )
-        return str(path)
-
-    def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        state = super().get_state(*args, **kwargs)
-        if getattr(self.config, "save_replay", True):
-            state["wmrmoe_replay"] = self.replay_buffer.get_state()
-        return state
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        super().set_state(state)
-        if "wmrmoe_replay" in state:
-            self.replay_buffer.set_state(state["wmrmoe_replay"])
-            self.replay_restored = True
 
 
 class DreamerBatchPolicy:

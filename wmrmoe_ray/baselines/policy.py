@@ -40,26 +40,12 @@ def build_sac_module(cfg: Any, obs_dim: int, act_dim: int) -> Any:
     return spec.build()
 
 
-class BaselineBatchPolicy:
-    """A baseline's policy network acting for a group of episodes (one forward per step)."""
+class SACBatchPolicy:
+    """A SAC-family checkpoint's policy network (``sac``, ``sac-lag``, ``cvpo``): one forward per
+    step for the group, acting with the squashed Gaussian's mode."""
 
-    def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
-        if options:
-            raise ValueError(
-                f"baseline checkpoints (sac, sac-lag, cvpo, dreamerv3) take no --policy-option and no "
-                f"--safety-layer (they have no planner), got {sorted(options)}; drop them"
-            )
-        payload = load_policy_payload(resolve_checkpoint_dir(path))
-        self.algo = payload_algo(payload)
-        self._dreamer = None
-        if self.algo == "dreamerv3":  # a recurrent world-model policy (baselines/dreamer.py)
-            from wmrmoe_ray.baselines.dreamer import DreamerBatchPolicy
-
-            self._dreamer = DreamerBatchPolicy(payload)
-            self.env_config = dict(payload.get("env_config") or {})
-            return
-        self.cfg = baseline_from_saved(self.algo, payload["method"])
-        self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})
+    def __init__(self, payload: dict[str, Any]) -> None:
+        self.cfg = baseline_from_saved(payload_algo(payload), payload["method"])
         state = payload["state_dict"]
         obs_dim = int(state["pi_encoder.net.mlp.0.weight"].shape[1])
         act_dim = (
@@ -72,12 +58,9 @@ class BaselineBatchPolicy:
         self._dist = self.module.get_inference_action_dist_cls()
 
     def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
-        if self._dreamer is not None:
-            self._dreamer.reset(seeds=seeds, infos=infos)
+        pass
 
     def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
-        if self._dreamer is not None:
-            return self._dreamer.act(obs, live)
         with torch.no_grad():
             out = self.module.forward_inference(
                 {"obs": torch.as_tensor(np.asarray(obs), dtype=torch.float32)}
@@ -87,6 +70,34 @@ class BaselineBatchPolicy:
             # would return the unsquashed mean, which the env runner then clips
             action = torch.tanh(mean)
         return action.numpy().astype(np.float64)
+
+
+class BaselineBatchPolicy:
+    """A baseline's checkpoint acting for a group of episodes: the options checked, the policy
+    file read, and the algo's own policy (:class:`SACBatchPolicy`, or DreamerV3's recurrent
+    :class:`~wmrmoe_ray.baselines.dreamer.DreamerBatchPolicy`) doing the acting."""
+
+    def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
+        if options:
+            raise ValueError(
+                f"baseline checkpoints (sac, sac-lag, cvpo, dreamerv3) take no --policy-option and no "
+                f"--safety-layer (they have no planner), got {sorted(options)}; drop them"
+            )
+        payload = load_policy_payload(resolve_checkpoint_dir(path))
+        self.algo = payload_algo(payload)
+        self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})
+        if self.algo == "dreamerv3":
+            from wmrmoe_ray.baselines.dreamer import DreamerBatchPolicy
+
+            self._impl: Any = DreamerBatchPolicy(payload)
+        else:
+            self._impl = SACBatchPolicy(payload)
+
+    def reset(self, *, seeds: list[int], infos: list[dict[str, Any]]) -> None:
+        self._impl.reset(seeds=seeds, infos=infos)
+
+    def act(self, obs: np.ndarray, live: np.ndarray) -> np.ndarray:
+        return self._impl.act(obs, live)
 
     def episode_stats(self, index: int) -> dict[str, float]:
         return {}

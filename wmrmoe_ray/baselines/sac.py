@@ -4,7 +4,7 @@ What this adds to RLlib's ``SAC``: the env-step count and learner-update count a
 ``wmrmoe/env_steps`` and ``wmrmoe/learner_updates`` in each result (what ``wmrmoe train`` writes
 to ``results.parquet``), the episode metrics of the method's runs (``env/success``,
 ``env/cost``, ... from :class:`WMRMoECallbacks`), the replay in
-the checkpoint (RLlib's new-stack checkpoints hold none), and ``wmrmoe_policy.pt`` beside each checkpoint:
+the checkpoint and ``wmrmoe_policy.pt`` (both :class:`HarnessAlgorithm`) beside each checkpoint:
 the policy network's tensors with the config as plain data, which ``wmrmoe eval --policy`` loads
 without unpickling anything (:mod:`wmrmoe_ray.baselines.policy`).
 """
@@ -15,11 +15,10 @@ from typing import Any
 
 from ray.rllib.algorithms.sac import SAC, SACConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
-from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from wmrmoe_ray.baselines.config import SACBaselineConfig
+from wmrmoe_ray.baselines.harness import HarnessAlgorithm
 from wmrmoe_ray.rllib.callbacks import WMRMoECallbacks
-from wmrmoe_ray.rllib.policy_file import save_policy
 
 POLICY_PREFIXES = ("pi_encoder.", "pi.")  # the inference-only module's tensors (policy network)
 
@@ -30,9 +29,11 @@ class BaselineSACConfig(SACConfig):
         self.baseline: dict[str, Any] = {}  # SACBaselineConfig.to_dict(), saved in the policy file
         self.algo_name = "sac"
         self.learner_threads: int | None = 1  # the local learner's torch threads (None: torch's default)
+        self.save_replay = True  # the replay goes into the checkpoint (HarnessAlgorithm)
+        self.replay_type = "PrioritizedEpisodeReplayBuffer"  # RLlib's, by the name it accepts
 
 
-def sac_config(cfg: SACBaselineConfig, config: SACConfig | None = None) -> SACConfig:
+def sac_config(cfg: SACBaselineConfig, config: BaselineSACConfig | None = None) -> SACConfig:
     """``config`` (a :class:`BaselineSACConfig` by default) with ``cfg``'s settings applied."""
     s = cfg.sac
     config = config if config is not None else BaselineSACConfig()
@@ -54,7 +55,7 @@ def sac_config(cfg: SACBaselineConfig, config: SACConfig | None = None) -> SACCo
             training_intensity=intensity,
             num_steps_sampled_before_learning_starts=s.learning_starts,
             replay_buffer_config={
-                "type": "PrioritizedEpisodeReplayBuffer",
+                "type": config.replay_type,
                 "capacity": s.replay_capacity,
                 "alpha": 0.6,
                 "beta": 0.4,
@@ -66,30 +67,15 @@ def sac_config(cfg: SACBaselineConfig, config: SACConfig | None = None) -> SACCo
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
     config.baseline = cfg.to_dict()
-    config.store_buffer_in_checkpoints = True
     return config
 
 
-class BaselineSAC(SAC):
+class BaselineSAC(HarnessAlgorithm, SAC):
     """RLlib's SAC plus the counters and the policy file that ``wmrmoe train``/``eval`` use."""
 
     @classmethod
     def get_default_config(cls) -> BaselineSACConfig:
         return BaselineSACConfig()
-
-    def setup(self, config: Any) -> None:
-        threads = getattr(config, "learner_threads", None)
-        if threads and config.num_learners == 0:  # the learner runs in this process
-            import torch
-
-            torch.set_num_threads(int(threads))
-        super().setup(config)
-        self.progress = None  # wmrmoe train sets a printer; SAC has no long phase to report
-        self.replay_restored = False  # set_state: the checkpoint held the replay
-
-    @property
-    def _env_steps(self) -> int:
-        return int(self.metrics.peek((ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0))
 
     def train(self) -> dict[str, Any]:
         result = super().train()
@@ -100,34 +86,6 @@ class BaselineSAC(SAC):
         )
         return result
 
-    # RLlib's new-stack checkpoints hold no replay (its store_buffer_in_checkpoints is the old
-    # stack's): the replay goes into our part of the state unless --no-save-replay
-    def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        state = super().get_state(*args, **kwargs)
-        if getattr(self.config, "store_buffer_in_checkpoints", True) and self.local_replay_buffer is not None:
-            state["wmrmoe_replay"] = self.local_replay_buffer.get_state()
-        return state
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        super().set_state(state)
-        self.replay_restored = "wmrmoe_replay" in state
-        if self.replay_restored:
-            self.local_replay_buffer.set_state(state["wmrmoe_replay"])
-
     def policy_state(self) -> dict[str, Any]:
         """The policy network's tensors (the learner's module, inference part only)."""
-        state = self.learner_group.get_state(components="learner/rl_module/default_policy")
-        module = state["learner"]["rl_module"]["default_policy"]
-        return {k: v for k, v in module.items() if k.startswith(POLICY_PREFIXES)}
-
-    def save_to_path(self, path: Any = None, *args: Any, **kwargs: Any) -> str:
-        """RLlib's checkpoint plus ``wmrmoe_policy.pt`` (tensors and plain data only)."""
-        path = super().save_to_path(path, *args, **kwargs)
-        save_policy(
-            str(path),
-            self.policy_state(),
-            dict(self.config.baseline),
-            dict(self.config.env_config),
-            algo=self.config.algo_name,
-        )
-        return str(path)
+        return {k: v for k, v in super().policy_state().items() if k.startswith(POLICY_PREFIXES)}

@@ -171,6 +171,7 @@ class BaselineSACLagConfig(BaselineSACConfig):
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or BaselineSACLag)
         self.algo_name = "sac-lag"
+        self.replay_type = COST_BUFFER  # sac_config's replay: the transitions' costs come with them
         self.lagrange: dict[str, Any] = {}
 
     def validate(self) -> None:
@@ -202,9 +203,6 @@ class BaselineSACLagConfig(BaselineSACConfig):
 
 def sac_lag_config(cfg: SACLagBaselineConfig, config: BaselineSACLagConfig | None = None) -> Any:
     config = sac_config(cfg, config if config is not None else BaselineSACLagConfig())  # type: ignore[arg-type]
-    rb = dict(config.replay_buffer_config)
-    rb["type"] = COST_BUFFER
-    config.training(replay_buffer_config=rb)
     config.lagrange = dict(cfg.to_dict()["lagrange"])
     config.lagrange_init = cfg.lagrange.init
     return config
@@ -393,9 +391,6 @@ class BaselineCVPOConfig(BaselineSACLagConfig):
 
 def cvpo_config(cfg: CVPOBaselineConfig, config: BaselineCVPOConfig | None = None) -> Any:
     config = sac_config(cfg, config if config is not None else BaselineCVPOConfig())  # type: ignore[arg-type]
-    rb = dict(config.replay_buffer_config)
-    rb["type"] = COST_BUFFER
-    config.training(replay_buffer_config=rb)
     config.cvpo = dict(cfg.to_dict()["cvpo"])
     return config
 
