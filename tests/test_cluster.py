@@ -55,10 +55,21 @@ def _stop_nodes(*temp_dirs, grace_s=20.0):
     assert not left, f"Ray processes of {marks} still running after SIGKILL: {left}"
 
 
+_ISSUED: set[int] = set()
+
+
 def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free loopback port not handed out before in this process: the kernel may give a just-closed
+    port again, and two flags of one `ray start` on the same port fail it (CI saw
+    ``--dashboard-agent-grpc-port`` and ``--ray-client-server-port`` both get 47109)."""
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _ISSUED:
+            _ISSUED.add(port)
+            return port
+    raise RuntimeError("no free loopback port not already handed out after 100 tries")
 
 
 def agent_ports():
