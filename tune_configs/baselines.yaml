@@ -9,8 +9,10 @@ success: >
   much lower SR. Check: WM-RMoE >= every baseline in SR at medium density.
 preset: cpu
 runners: {num_env_runners: 2, num_envs_per_runner: 4, rollout_fragment_length: 50}
+# trials run one seed of every algo at a time (Tune varies the first key, algo, fastest); the
+# RLlib baselines first in each round, whose code does not depend on the method's
 grid:
-  algo: [wmrmoe, safedreamer, dreamerv3, sac, sac-lag, cvpo]
+  algo: [sac, sac-lag, cvpo, dreamerv3, safedreamer, wmrmoe]
   training.seed: [0, 1, 2]
 budget:
   stop_env_steps: 110000
