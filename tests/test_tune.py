@@ -8,7 +8,8 @@ from wmrmoe_ray.baselines.config import RLLIB_BASELINES
 from wmrmoe_ray.core.strict_config import ConfigError
 from wmrmoe_ray.tune.spec import ABLATIONS, cell_configs, load_spec
 
-CONFIGS = sorted((pathlib.Path(__file__).resolve().parents[1] / "tune_configs").glob("*.yaml"))
+TUNE_DIR = pathlib.Path(__file__).resolve().parents[1] / "tune_configs"
+CONFIGS = sorted(TUNE_DIR.glob("*.yaml"))
 
 
 def test_there_are_the_five_sweeps():
@@ -192,3 +193,41 @@ def test_a_multi_node_sweep_needs_storage_every_node_reaches():
     _check_storage("/mnt/nfs/sweeps", two)
     _check_storage(None, one)
     assert is_uri("s3://b/p") and is_uri("gs://b") and not is_uri("/mnt/nfs/x")
+
+
+def test_a_sweep_whose_trial_the_cluster_cannot_place_is_refused_before_any_trial(tmp_path, monkeypatch):
+    """baselines.yaml's trial takes 3 logical CPUs (learner + 2 env runners): a local runtime is
+    sized for it, as `wmrmoe train` is, and a cluster too small for it is refused with the fix,
+    where Tune would leave the trial pending forever."""
+    from types import SimpleNamespace
+
+    import wmrmoe_ray.cluster
+    from wmrmoe_ray.cli.common import UsageError
+    from wmrmoe_ray.cli.main import build_parser
+    from wmrmoe_ray.tune.command import _check_capacity
+    from wmrmoe_ray.tune.sweep import trial_cpus
+
+    spec = load_spec(TUNE_DIR / "baselines.yaml")
+    assert trial_cpus(spec) == 3
+    with pytest.raises(UsageError, match=r"CPU: 3 per trial, the cluster has 2.*num_env_runners=1"):
+        _check_capacity(spec, SimpleNamespace(cluster_resources=lambda: {"CPU": 2.0}))
+    _check_capacity(spec, SimpleNamespace(cluster_resources=lambda: {"CPU": 3.0}))
+    tagged = load_spec(TUNE_DIR / "baselines.yaml", overrides={"runners": {"rollout_resource": "rollout"}})
+    with pytest.raises(UsageError, match=r"rollout: 2 per trial, the cluster has 1"):
+        _check_capacity(tagged, SimpleNamespace(cluster_resources=lambda: {"CPU": 8.0, "rollout": 1.0}))
+
+    asked = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_init(address, *, num_cpus=None, quiet=True):
+        asked["num_cpus"] = num_cpus
+        raise Stop
+
+    monkeypatch.setattr(wmrmoe_ray.cluster, "init_ray", fake_init)
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    args = build_parser().parse_args(["tune", str(TUNE_DIR / "baselines.yaml"), "--out", str(tmp_path / "s")])
+    with pytest.raises(Stop):
+        args.func(args)
+    assert asked["num_cpus"] == 3

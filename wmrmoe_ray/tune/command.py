@@ -142,9 +142,29 @@ def _check_storage(storage: str | None, ray: Any) -> None:
         )
 
 
+def _check_capacity(spec: Any, ray: Any) -> None:
+    """Refuse, before any trial starts, a sweep whose trial the cluster can never place (Tune would
+    leave it pending forever with a warning a minute)."""
+    from wmrmoe_ray.tune.sweep import trial_cpus
+
+    total = ray.cluster_resources()
+    need = {"CPU": float(trial_cpus(spec))}
+    if spec.runners.rollout_resource:
+        need[spec.runners.rollout_resource] = float(spec.runners.num_env_runners)
+    short = {k: (v, float(total.get(k, 0.0))) for k, v in need.items() if float(total.get(k, 0.0)) < v}
+    if short:
+        what = "; ".join(f"{k}: {v:g} per trial, the cluster has {have:g}" for k, (v, have) in short.items())
+        raise UsageError(
+            f"one trial of this sweep cannot be placed on the cluster ({what}): each trial takes 1 CPU "
+            f"for its learner and 1 per env runner (runners.num_env_runners={spec.runners.num_env_runners}"
+            + (f", each with 1 {spec.runners.rollout_resource!r}" if spec.runners.rollout_resource else "")
+            + "). Lower runners.num_env_runners (--spec-set runners.num_env_runners=1) or add nodes."
+        )
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     from wmrmoe_ray.cluster import init_ray
-    from wmrmoe_ray.tune.sweep import run_sweep
+    from wmrmoe_ray.tune.sweep import run_sweep, trial_cpus
 
     plan = prepare_tune(args)
     spec, out = plan["spec"], plan["out"]
@@ -163,10 +183,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / SPEC_FILE, json.loads(json.dumps(spec_dict(spec), default=str)))
-    ray = init_ray(args.address, num_cpus=os.cpu_count() or 1)
+    # a local runtime gets at least one trial's logical CPUs (its learner and env runners), as
+    # `wmrmoe train` does: the main command's 2 runners + learner on a 2-core machine oversubscribe
+    # it, and with only the cores' count Tune would leave the trial pending forever
+    need = trial_cpus(spec) if spec.kind == "train" else 0
+    ray = init_ray(args.address, num_cpus=max(os.cpu_count() or 1, need))
     try:
         if spec.kind == "train":
             _check_storage(args.storage, ray)
+            _check_capacity(spec, ray)
         meta = run_sweep(
             spec,
             out,

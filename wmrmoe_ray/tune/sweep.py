@@ -33,6 +33,12 @@ def param_space(spec: SweepSpec) -> dict[str, Any]:
     return {"spec": spec_dict(spec), "cell": cell}
 
 
+def trial_cpus(spec: SweepSpec) -> int:
+    """Logical CPUs one training trial reserves (:func:`trial_resources`): its learner's and one
+    per env runner."""
+    return 1 + int(spec.runners.num_env_runners)
+
+
 def trial_resources(spec: SweepSpec) -> Any:
     from ray import tune
 
