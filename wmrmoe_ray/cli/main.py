@@ -42,6 +42,14 @@ DELEGATED = {
     "report replay": ("wmrmoe_ray.report.replay", "an evaluated episode as an animated bird's-eye GIF"),
     "report html": ("wmrmoe_ray.report.html", "one static page of results from saved records"),
     "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
+    "report plans": (
+        "wmrmoe_ray.report.plans",
+        "the mechanism figures (modes, routing within an episode, rollout fidelity) from recorded decisions",
+    ),
+    "record plans": (
+        "wmrmoe_ray.offline.record_plans",
+        "a checkpoint's decisions in full (candidates, elites, GMM, CEM shadow, open-loop predictions)",
+    ),
 }
 
 

@@ -21,7 +21,7 @@ Every mode updates the posterior, so switching modes mid-episode is seamless.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 
@@ -99,6 +99,10 @@ class Agent:
             if cfg.safety.on
             else None
         )
+        # keep_plan: the last planned step's full PlanTrace and the planner's inputs stay in
+        # ``last_plan`` (the plan recorder's figures; off while training and evaluating)
+        self.keep_plan = False
+        self.last_plan: dict[str, Any] = {}
 
     # -- state ---------------------------------------------------------------------------
     def initial_state(self, batch: int) -> dict[str, torch.Tensor]:
@@ -218,6 +222,14 @@ class Agent:
             prev_action=prev_action,
         )
         action, memory, tr = result.action, result.memory, result.trace
+        if self.keep_plan:
+            self.last_plan = {
+                "trace": tr,
+                "post": post,
+                "obs": obs,
+                "prev_action": prev_action,
+                "lagrange_lambda": float(lagrange_lambda),
+            }
         shielded = torch.zeros(B, device=self.device)
         if self.safety is not None:  # the opt-in layer, after the method has chosen
             out = self.safety(action, tr.plan_cost, prev_action, obs, state["shield_left"] * (~first).float())

@@ -7,7 +7,9 @@ Each ``DIR`` may be:
   recorded episode (``wmrmoe report replay``);
 - a training run (``wmrmoe train --out``: ``results.parquet``): its binned learning curve as a
   figure (``wmrmoe report curves``);
-- a sweep (``wmrmoe tune --out``: ``summary.md``): its summary as text.
+- a sweep (``wmrmoe tune --out``: ``summary.md``): its summary as text;
+- recorded decisions (``wmrmoe record plans --out``: ``plans.npz``): the mode, routing and
+  rollout-fidelity figures and their tables (``wmrmoe report plans``).
 
 Writes ``OUT/index.html`` and the figures beside it; no Ray, no simulator.
 """
@@ -55,7 +57,7 @@ def build(inputs: Sequence[Path], out: Path, bin_steps: int = 5000) -> dict[str,
     out.mkdir(parents=True, exist_ok=True)
     evals: list[tuple[str, dict[str, Any]]] = []
     sections: list[str] = []
-    held: dict[str, list[str]] = {"evaluations": [], "curves": [], "replays": [], "sweeps": []}
+    held: dict[str, list[str]] = {"evaluations": [], "curves": [], "replays": [], "sweeps": [], "plans": []}
     for i, d in enumerate(Path(p) for p in inputs):
         shown = False
         if (d / "summary.json").exists() and (d / "run.json").exists():
@@ -91,9 +93,21 @@ def build(inputs: Sequence[Path], out: Path, bin_steps: int = 5000) -> dict[str,
             )
             held["sweeps"].append(str(d))
             shown = True
+        if (d / "plans.npz").exists() and (d / "meta.json").exists():
+            from wmrmoe_ray.report.plans import build as build_plans
+
+            text, files = build_plans(d, out, prefix=f"plans-{i}-")
+            sections.append(
+                f"<h2>Recorded decisions: {html.escape(d.name)}</h2>"
+                + "".join(f'<img src="{f}" alt="{html.escape(n)}">' for n, f in files.items())
+                + f"<pre>{html.escape(text)}</pre>"
+            )
+            held["plans"].append(str(d))
+            shown = True
         if not shown:
             raise HtmlError(
-                f"{d}: no evaluation (summary.json + run.json), training run (results.parquet) or sweep"
+                f"{d}: no evaluation (summary.json + run.json), training run (results.parquet), sweep"
+                " or recorded decisions (plans.npz)"
             )
     body = ["<h1>wmrmoe_ray results</h1>"]
     if evals:
