@@ -180,3 +180,37 @@ def test_a_sweeps_curves_are_per_cell_means_and_stds_over_seeds(tmp_path):
     assert second["AER"] == pytest.approx(22.5) and second["SR_std"] == 0.0
     assert curves_main([str(sweep), "--bin-steps", "200", "--plot", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").stat().st_size > 0 and "### algo=sac" in (sweep / "curves.md").read_text()
+
+
+def test_a_sweeps_routing_weights_over_training_are_means_and_stds_over_seeds(tmp_path):
+    """Issue 28's routing-over-training figure: the router weights each trial reported, per bin,
+    mean ± std over the cell's seeds; a baseline cell (no weights reported) has none."""
+    from wmrmoe_ray.report.curves import curves_main, sweep_curves
+
+    sweep = tmp_path / "sweep"
+    (sweep / "tune" / "abl").mkdir(parents=True)
+    (sweep / "sweep.json").write_text(json.dumps({"spec": {"name": "abl"}}))
+    for algo, seed, w_rl in (("wmrmoe", 0, 0.2), ("wmrmoe", 1, 0.4), ("sac", 0, None)):
+        trial = sweep / "tune" / "abl" / f"trial_{algo}_{seed}"
+        trial.mkdir()
+        (trial / "params.json").write_text(json.dumps({"cell": {"algo": algo, "training.seed": seed}}))
+        rows = []
+        for i in range(2):
+            row = {
+                "env_steps": 100.0 * (i + 1),
+                "episodes": 2.0 * (i + 1),
+                "SR": 50.0,
+                "AER": 1.0,
+                "AEC": 1.0,
+            }
+            if w_rl is not None:
+                row.update(w_rl=w_rl, w_memory=0.5, w_rule=0.5 - w_rl)
+            rows.append(row)
+        (trial / "result.json").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    curves = sweep_curves(sweep, bin_steps=200)
+    (b,) = curves["algo=wmrmoe"]
+    assert b["w_rl"] == pytest.approx(0.3) and b["w_rl_std"] == pytest.approx(0.1)
+    assert b["w_rule"] == pytest.approx(0.2) and "w_rl" not in curves["algo=sac"][0]
+    assert curves_main([str(sweep), "--bin-steps", "200", "--plot", str(tmp_path / "c.png")]) == 0
+    text = (sweep / "curves.md").read_text()
+    assert "w_rl" in text and "0.300 ± 0.100" in text

@@ -258,8 +258,11 @@ def sweep_trial_rows(sweep: Path) -> list[tuple[str, int, dict[str, np.ndarray]]
         rows = [json.loads(line) for line in trial.read_text().splitlines() if line.strip()]
         if not rows:
             continue
-        keys = ("env_steps", "episodes", *CURVE_METRICS)
-        cols = {k: np.array([float(r.get(k, math.nan)) for r in rows]) for k in keys}
+        keys = ("env_steps", "episodes", *CURVE_METRICS, *ROUTING)
+        cols = {k: np.array([float(r.get(k, math.nan) or math.nan) for r in rows]) for k in keys}
+        for k in ROUTING:  # baselines report no routing: leave their columns out
+            if np.isnan(cols[k]).all():
+                del cols[k]
         out.append((cell_label(cell), int(cell.get(SEED_KEY, 0)), cols))
     if not out:
         raise ReportError(f"{sweep}: no trial has reported yet (tune/{name}/*/result.json).")
@@ -286,10 +289,11 @@ def sweep_curves(sweep: Path, bin_steps: int) -> dict[str, list[dict[str, float]
                 "env_steps_to": max(r["env_steps_to"] for r in group),
                 "seeds": len(group),
             }
-            for m in CURVE_METRICS:
-                v = np.array([r[m] for r in group if not math.isnan(r[m])])
-                row[m] = float(v.mean()) if len(v) else math.nan
-                row[f"{m}_std"] = float(v.std()) if len(v) else math.nan
+            for m in (*CURVE_METRICS, *ROUTING):
+                v = np.array([r[m] for r in group if not math.isnan(r.get(m, math.nan))])
+                if m in CURVE_METRICS or len(v):
+                    row[m] = float(v.mean()) if len(v) else math.nan
+                    row[f"{m}_std"] = float(v.std()) if len(v) else math.nan
             rows.append(row)
         out[cell] = rows
     return out
@@ -298,10 +302,20 @@ def sweep_curves(sweep: Path, bin_steps: int) -> dict[str, list[dict[str, float]
 def sweep_curves_markdown(curves: dict[str, list[dict[str, float]]]) -> str:
     out = []
     for cell, rows in curves.items():
-        out += [f"### {cell}", "", "| env steps | seeds | SR (%) | AER | AEC |", "|---|---|---|---|---|"]
+        routing = [m for m in ROUTING if any(m in r for r in rows)]
+        head = ["SR (%)", "AER", "AEC", *routing]
+        out += [
+            f"### {cell}",
+            "",
+            "| env steps | seeds | " + " | ".join(head) + " |",
+            "|---|---|" + "---|" * len(head),
+        ]
         for r in rows:
-            cells = " | ".join(f"{r[m]:.1f} ± {r[m + '_std']:.1f}" for m in CURVE_METRICS)
-            out.append(f"| {r['env_steps_from']:.0f}-{r['env_steps_to']:.0f} | {r['seeds']} | {cells} |")
+            cells = [f"{r[m]:.1f} ± {r[m + '_std']:.1f}" for m in CURVE_METRICS]
+            cells += [f"{r[m]:.3f} ± {r[m + '_std']:.3f}" if m in r else "-" for m in routing]
+            out.append(
+                f"| {r['env_steps_from']:.0f}-{r['env_steps_to']:.0f} | {r['seeds']} | {' | '.join(cells)} |"
+            )
         out.append("")
     return "\n".join(out)
 
@@ -313,15 +327,33 @@ def plot_sweep_curves(curves: dict[str, list[dict[str, float]]], path: Path, tit
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    routed = [cell for cell, rows in curves.items() if any("w_rl" in r for r in rows)]
+    fig, axes = plt.subplots(1, 3 + len(routed), figsize=(14 + 4.6 * len(routed), 3.8), squeeze=False)
+    axes = axes[0]
     for k, (cell, rows) in enumerate(curves.items()):
         x = np.array([0.5 * (r["env_steps_from"] + r["env_steps_to"]) for r in rows])
-        for ax, m in zip(axes, CURVE_METRICS, strict=True):
+        for ax, m in zip(axes, CURVE_METRICS, strict=False):
             y = np.array([r[m] for r in rows])
             sd = np.array([r[f"{m}_std"] for r in rows])
             ax.plot(x, y, color=f"C{k}", label=cell, marker="o", ms=2)
             ax.fill_between(x, y - sd, y + sd, color=f"C{k}", alpha=0.2)
-    for ax, label in zip(axes, ("SR (%)", "AER", "AEC"), strict=True):
+    # routing over training (paper: rule-dominated early, RL-dominated late), one panel per cell
+    for ax, cell in zip(axes[3:], routed, strict=True):
+        rows = curves[cell]
+        for j, m in enumerate(("w_rl", "w_memory", "w_rule")):
+            pts = [
+                (0.5 * (r["env_steps_from"] + r["env_steps_to"]), r[m], r[f"{m}_std"]) for r in rows if m in r
+            ]
+            if pts:
+                x, y, sd = (np.array(v) for v in zip(*pts, strict=True))
+                ax.plot(x, y, color=("tab:blue", "tab:green", "tab:red")[j], label=m, marker="o", ms=2)
+                ax.fill_between(x, y - sd, y + sd, color=("tab:blue", "tab:green", "tab:red")[j], alpha=0.2)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"router weights: {cell}", fontsize=9)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax, label in zip(axes, ("SR (%)", "AER", "AEC"), strict=False):
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
