@@ -63,11 +63,13 @@ def test_the_fidelity_table_pairs_each_prediction_with_the_real_observation_k_st
         pred[r, : len(rows)] = a["next_obs"][rows]
     perfect["pred_obs"] = pred
     fid = plans.fidelity(perfect, meta)
-    for row in fid["rows"]:
+    assert [r["k"] for r in fid["rows"]] == list(range(meta["planner"]["horizon"] + 1))  # 0: reconstruction
+    for row in fid["rows"][1:]:
         assert row["model_ego_y_m"] == pytest.approx(0.0, abs=1e-2)  # float16 storage only
         assert row["model_ego_vx_mps"] == pytest.approx(0.0, abs=1e-2)
     real = plans.fidelity(a, meta)  # the untrained model is far off; the reference is close
-    assert real["rows"][0]["model_ego_vx_mps"] > real["rows"][0]["cv_ego_vx_mps"]
+    assert real["rows"][1]["model_ego_vx_mps"] > real["rows"][1]["cv_ego_vx_mps"]
+    assert real["rows"][0]["model_ego_vx_mps"] > 0.0 and real["rows"][0]["cv_ego_vx_mps"] == 0.0
 
 
 def test_modes_are_counted_as_distinct_and_an_action_between_them_is_found():

@@ -18,7 +18,8 @@ seeds as ``wmrmoe eval``; one process, no Ray) and writes, for every decision of
 - the world model's **open-loop prediction** from that step's posterior along the actions actually
   executed over the next ``H`` steps (the planner's ``imagine_sample`` setting, a generator seeded per
   episode): the decoded observations and the predicted per-step cost, beside which the real future
-  lies in the same file (entries past the episode's end are NaN).
+  lies in the same file (entries past the episode's end are NaN); and the posterior's own decoding
+  (the reconstruction of the observation, the floor of the prediction error).
 
 ``DIR/plans.npz`` holds one row per decision (``episode``, ``t`` index them); ``DIR/meta.json`` the
 policy, its planner settings, the seeds and each episode's outcome. Sizes: about 20 kB per decision
@@ -114,7 +115,8 @@ def _decision_row(trace: Any, cem: Any) -> dict[str, np.ndarray]:
 @torch.no_grad()
 def open_loop(agent: Any, posts: Sequence[dict[str, torch.Tensor]], actions: np.ndarray, seed: int) -> tuple:
     """Decoded observations ``(T, H, D)`` and predicted costs ``(T, H)`` imagined from each step's
-    posterior along the next ``H`` executed actions; NaN past the episode's end."""
+    posterior along the next ``H`` executed actions, NaN past the episode's end; and each
+    posterior decoded ``(T, D)`` (the reconstruction of the observation it was inferred from)."""
     wm, pc = agent.parts.world_model, agent.cfg.planner
     T, H = len(posts), pc.horizon
     state = {k: torch.cat([p[k] for p in posts], 0) for k in ("deter", "stoch")}
@@ -132,7 +134,8 @@ def open_loop(agent: Any, posts: Sequence[dict[str, torch.Tensor]], actions: np.
     cost = wm.predict(feat).cost.numpy().astype(np.float32)
     decoded[~valid] = np.nan
     cost[~valid] = np.nan
-    return decoded, cost
+    recon = wm.decode(wm.features(state)).numpy().astype(np.float32)
+    return decoded, cost, recon
 
 
 def record(
@@ -191,10 +194,11 @@ def record(
 
         rec = run_episode(env, policy, int(ep_seed), on_step=on_step)
         actions = np.stack([r["action"] for r in ep_rows])
-        decoded, pred_cost = open_loop(agent, posts, actions, 104_729 * (seed + 1) + int(ep_seed))
+        decoded, pred_cost, recon = open_loop(agent, posts, actions, 104_729 * (seed + 1) + int(ep_seed))
         for t, r in enumerate(ep_rows):
             r["pred_obs"] = decoded[t].astype(np.float16)
             r["pred_cost"] = pred_cost[t]
+            r["recon_obs"] = recon[t].astype(np.float16)
         rows.extend(ep_rows)
         outcomes.append(
             {

@@ -28,7 +28,8 @@ From ``DIR/plans.npz`` and ``DIR/meta.json`` (:mod:`wmrmoe_ray.offline.record_pl
   relative position (where that slot holds a vehicle in the real observation), in metres and m/s,
   beside the constant-velocity reference (each quantity extrapolated with the observed
   velocities); and the mean predicted against the realised per-step cost, over all decisions and
-  over those within 10 steps before a collision.
+  over those within 10 steps before a collision. Row k = 0 is the reconstruction: each posterior
+  decoded against the observation it was inferred from (the floor of the prediction error).
 
 ``plans.md`` collects the tables; ``plans.json`` the figures' numbers.
 """
@@ -293,6 +294,19 @@ def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
     quantities = {"ego_y_m": 1, "ego_vx_mps": 2, "nb_dx_m": 6, "nb_dy_m": 7}
     velocity = {"ego_y_m": 3, "ego_vx_mps": None, "nb_dx_m": 8, "nb_dy_m": 9}
     rows_out = []
+    if "recon_obs" in a:  # k = 0: the posterior decoded against the observation it came from
+        rec = _physical(a["recon_obs"].astype(np.float32), layout)
+        present = (a["obs"][:, 10] ** 2 + a["obs"][:, 11] ** 2) > 0.5
+        row0: dict[str, Any] = {"k": 0, "decisions": len(a["t"])}
+        for name, col in quantities.items():
+            mask = present if name.startswith("nb_") else np.ones(len(a["t"]), dtype=bool)
+            err = np.abs(rec[mask, col] - now[mask, col])
+            row0[f"model_{name}"] = float(np.mean(err)) if mask.any() else float("nan")
+            row0[f"cv_{name}"] = 0.0
+        for key in ("pred_cost", "real_cost", "pre_crash_pred_cost", "pre_crash_real_cost"):
+            row0[key] = float("nan")
+        row0["pre_crash_decisions"] = 0
+        rows_out.append(row0)
     for k in range(1, H + 1):
         real_rows = [index.get((int(e), int(t) + k - 1)) for e, t in zip(a["episode"], a["t"], strict=True)]
         ok = np.array([r is not None for r in real_rows])
