@@ -32,7 +32,7 @@ from wmrmoe_ray.core.router import N_EXPERTS, summary_dim
 from wmrmoe_ray.core.rule_expert import RuleExpert, exploring_rule_config
 from wmrmoe_ray.core.safety import RuleSafetyLayer
 
-Mode = Literal["plan", "explore", "rule", "random"]
+Mode = Literal["plan", "actor", "explore", "rule", "random"]
 
 TRACE_COLUMNS: dict[str, tuple[int, ...]] = {
     # what the learner needs for router distillation (eq. L_gate), per step
@@ -156,6 +156,8 @@ class Agent:
             action, memory, shield_left = self._plan_action(
                 state, post, obs, first, memory, trace, lagrange_lambda, generator
             )
+        elif mode == "actor":  # the latent SAC-Lag actor alone, its mode (SafeDreamer's BSRP-Lag)
+            action = parts.expert.actor.mode(wm.features(post))
         elif mode == "rule":
             action = parts.rule(obs)
         elif mode == "explore":
@@ -164,7 +166,7 @@ class Agent:
             action = torch.rand(B, self.cfg.planner.action_dim, generator=generator, device=self.device)
             action = 2.0 * action - 1.0
         else:
-            raise ValueError(f"unknown agent mode {mode!r}; use plan, rule or random")
+            raise ValueError(f"unknown agent mode {mode!r}; use plan, actor, explore, rule or random")
         if noise > 0.0:
             action = action + noise * torch.randn(action.shape, generator=generator, device=self.device)
         if mode == "explore":  # bursts replace the noisy rule action while they last

@@ -89,17 +89,27 @@ class CheckpointBatchPolicy:
     def __init__(self, path: str, env_cfg: CMDPConfig, options: dict[str, Any]) -> None:
         options = dict(options or {})
         seed = int(options.pop("seed", 0))
+        # act=actor: the latent SAC-Lag actor alone acts (its mode), no planner; for a safedreamer
+        # checkpoint that is SafeDreamer's BSRP-Lag variant, for the method's its RL expert alone
+        self.act_mode = str(options.pop("act", "plan"))
+        if self.act_mode not in ("plan", "actor"):
+            raise ValueError(f"act={self.act_mode!r}: choose act=plan (the planner, default) or act=actor")
         sections = {name: options.pop(name, {}) for name in ("planner", "rule", "safety")}
         flat = [name for name, value in sections.items() if not isinstance(value, dict)]
         if options or flat:
             bad = sorted(options) or flat
             raise ValueError(
-                f"checkpoint policies take the options 'seed', 'planner.<key>', 'rule.<key>' and "
-                f"'safety.<key>' (e.g. planner.cost_budget=0.5, rule.kp_lateral=1.0, "
+                f"checkpoint policies take the options 'seed', 'act', 'planner.<key>', 'rule.<key>' and "
+                f"'safety.<key>' (e.g. act=actor, planner.cost_budget=0.5, rule.kp_lateral=1.0, "
                 f"safety.layer=rule), got {bad}"
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, **sections)
+        if self.act_mode == "actor" and self.cfg.safety.on:
+            raise ValueError(
+                "act=actor with the rule safety layer on: the layer judges the planner's plan cost, which "
+                "the actor alone has none of; drop act=actor or --safety-layer rule."
+            )
         self.env_config: dict[str, Any] = dict(payload.get("env_config") or {})  # what it trained on
         self.last_trace: dict[str, torch.Tensor] = {}  # the planner's trace of the last act()
         self._base_seed = seed
@@ -133,7 +143,7 @@ class CheckpointBatchPolicy:
             self._first[idx],
             lagrange_lambda=self.lagrange_lambda,
             generator=self._gen,
-            mode="plan",
+            mode="plan" if self.act_mode == "plan" else "actor",
         )
         if everyone:
             self._state = new_state
@@ -142,6 +152,10 @@ class CheckpointBatchPolicy:
                 self._state[n] = self._state[n].index_copy(0, idx, v)
         self._first[idx] = False
         self.last_trace = trace
+        out = np.zeros((k, action.shape[1]), dtype=np.float64)
+        out[idx.numpy()] = action.numpy().astype(np.float64)
+        if self.act_mode == "actor":  # no plan: no router weights or proposals to report
+            return out
         columns = [trace[name][:, None] for name in _TRACE_STATS]
         step = torch.cat([trace["router_weights"], trace["elite_share"], *columns], dim=1).double()
         self._sums[idx] += step
@@ -151,8 +165,6 @@ class CheckpointBatchPolicy:
         self._prop[idx, :-1] += props
         self._prop[idx, -1] += trace["budget_share"].double()
         self._prop_n[idx] += has
-        out = np.zeros((k, action.shape[1]), dtype=np.float64)
-        out[idx.numpy()] = action.numpy().astype(np.float64)
         return out
 
     def episode_stats(self, index: int) -> dict[str, float]:

@@ -83,6 +83,8 @@ class PolicySpec:
             path = os.path.dirname(path)
         layer = (self.options.get("safety") or {}).get("layer")
         suffix = {"rule": "+rule-safety-layer", "off": "+no-safety-layer"}.get(str(layer), "")
+        if self.options.get("act") == "actor":  # the actor alone (safedreamer: BSRP-Lag)
+            suffix += "+actor"
         return f"{_checkpoint_algo_label(self.path)}:{os.path.basename(path)}{suffix}"
 
     def build(self, env_cfg: CMDPConfig) -> Policy:
