@@ -140,6 +140,15 @@ def test_the_multiplier_rises_while_cost_exceeds_the_limit_and_falls_otherwise()
     again = PIDLagrange(2.0, ki=0.5)
     again.load_state_dict(state)
     assert again.update(6.0) == lag.update(6.0) == pytest.approx(2.0)
+    # no windup: with kp = kd = 0 it is the method's projected dual ascent step for step, so a
+    # multiplier held at its cap falls on the first iteration under the limit
+    from wmrmoe_ray.core.lagrange import Lagrange, LagrangeConfig
+
+    capped = PIDLagrange(2.0, ki=1.0, max_value=3.0)
+    plain = Lagrange(LagrangeConfig(budget=2.0, lr=1.0, max_value=3.0))
+    costs = [12.0] * 5 + [1.0, 0.0, 7.0, 1.5]
+    assert [capped.update(c) for c in costs] == [plain.update(c)["lagrange/lambda"] for c in costs]
+    assert capped.value == pytest.approx(2.5)  # 3 -> 2 -> 0 -> 3 -> 2.5
 
 
 def test_costs_reach_the_batch_as_each_transitions_step_cost():

@@ -6,19 +6,24 @@ Lagrangian Methods"; OmniSafe's ``PIDLagrangian``):
 
 .. math::
 
-    e_k = J_k - d, \\quad I_k = \\max(0, I_{k-1} + k_i e_k), \\quad
+    e_k = J_k - d, \\quad I_k = \\Pi_{[0, \\lambda_{max}]}(I_{k-1} + k_i e_k), \\quad
     D_k = k_d \\max(0, \\bar J_k - \\bar J_{k-1}), \\quad
     \\lambda_k = \\Pi_{[0, \\lambda_{max}]}(k_p e_k + I_k + D_k)
 
-with ``\\bar J`` an exponential moving average of ``J`` (rate ``1 - ema``). With ``kp = kd = 0`` it
-is projected dual ascent, ``lambda <- clip(lambda + ki (J - d), 0, lambda_max)``, started at
-``init`` (OmniSafe's ``Lagrange``). The state is plain numbers, for checkpoints.
+with ``\\bar J`` an exponential moving average of ``J`` (rate ``1 - ema``). The integral is held in
+``[0, lambda_max]`` (anti-windup): with ``kp = kd = 0`` it is then exactly projected dual ascent,
+``lambda <- clip(lambda + ki (J - d), 0, lambda_max)`` started at ``init`` (OmniSafe's ``Lagrange``;
+the step of :func:`wmrmoe_ray.core.lagrange.projected_step`, which the method's multiplier takes),
+and a multiplier at its cap falls on the first iteration under the limit. The state is plain
+numbers, for checkpoints.
 """
 
 from __future__ import annotations
 
 import math
 from typing import Any
+
+from wmrmoe_ray.core.lagrange import projected_step
 
 
 class PIDLagrange:
@@ -59,7 +64,7 @@ class PIDLagrange:
         if math.isinf(j):
             raise ValueError(f"episode cost must be finite, got {episode_cost!r}")
         error = j - self.cost_limit
-        self.integral = max(0.0, self.integral + self.ki * error)
+        self.integral = projected_step(self.integral, self.ki, error, self.max_value)
         before = self.smoothed if self.smoothed is not None else j
         self.smoothed = self.ema * before + (1.0 - self.ema) * j
         derivative = self.kd * max(0.0, self.smoothed - before)

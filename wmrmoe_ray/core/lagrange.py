@@ -43,6 +43,11 @@ class LagrangeConfig:
             raise ConfigError("lagrange.budget is NaN; give a number >= 0.")
 
 
+def projected_step(value: float, step: float, violation: float, max_value: float) -> float:
+    """One projected dual-ascent step: ``clip(value + step * violation, 0, max_value)``."""
+    return min(max(value + step * violation, 0.0), max_value)
+
+
 class Lagrange:
     """Projected dual ascent on lambda >= 0 (see module docstring for the update rule)."""
 
@@ -67,7 +72,7 @@ class Lagrange:
         if not math.isfinite(jc):
             raise ValueError(f"cost estimate must be finite, got {cost_estimate!r}")
         violation = jc - self.cfg.budget
-        self._value = min(max(self._value + self.cfg.lr * violation, 0.0), self.cfg.max_value)
+        self._value = projected_step(self._value, self.cfg.lr, violation, self.cfg.max_value)
         self._updates += 1
         return {
             "lagrange/lambda": self._value,
