@@ -152,6 +152,7 @@ class Agent:
 
         trace = {k: torch.zeros(B, *shape, device=self.device) for k, shape in TRACE_COLUMNS.items()}
         shield_left = torch.zeros_like(state["shield_left"])  # only the safety layer's shield dwells
+        extra: dict[str, torch.Tensor] = {}  # the explore prefill's updated state
         if mode == "plan":
             action, memory, shield_left = self._plan_action(
                 state, post, obs, first, memory, trace, lagrange_lambda, generator
@@ -174,7 +175,20 @@ class Agent:
             action = torch.where(in_burst[:, None], extra["burst_action"], action)
             extra["burst_left"] = (extra["burst_left"] - 1).clamp(min=0)
         action = action.clamp(-1.0, 1.0)
+        next_state = self._next_state(state, post, action, shield_left, memory, extra)
+        return action, next_state, trace
 
+    @staticmethod
+    def _next_state(
+        state: dict[str, torch.Tensor],
+        post: dict[str, torch.Tensor],
+        action: torch.Tensor,
+        shield_left: torch.Tensor,
+        memory: PlannerMemory,
+        extra: dict[str, torch.Tensor],
+    ) -> dict[str, torch.Tensor]:
+        """The state after a step: the posterior, the executed action, the prefill's and the shield's
+        counters (``extra``: the explore prefill's updated ones) and the planner's memory."""
         next_state = {
             "deter": post["deter"],
             "stoch": post["stoch"],
@@ -184,13 +198,30 @@ class Agent:
             "burst_random": state["burst_random"],
             "aggressive": state["aggressive"],
             "shield_left": shield_left,
+            **extra,
         }
-        if mode == "explore":
-            next_state.update(extra)
         mem = memory.as_dict()
         mem["valid"] = mem["valid"].float()
         next_state.update({f"mem_{k}": v for k, v in mem.items()})
-        return action, next_state, trace
+        return next_state
+
+    def _keep_plan(
+        self,
+        trace: PlanTrace,
+        post: dict[str, torch.Tensor],
+        obs: torch.Tensor,
+        prev_action: torch.Tensor,
+        lagrange_lambda: float,
+    ) -> None:
+        """With ``keep_plan``: the decision's full trace and the planner's inputs in ``last_plan``."""
+        if self.keep_plan:
+            self.last_plan = {
+                "trace": trace,
+                "post": post,
+                "obs": obs,
+                "prev_action": prev_action,
+                "lagrange_lambda": float(lagrange_lambda),
+            }
 
     def _plan_action(
         self,
@@ -224,14 +255,7 @@ class Agent:
             prev_action=prev_action,
         )
         action, memory, tr = result.action, result.memory, result.trace
-        if self.keep_plan:
-            self.last_plan = {
-                "trace": tr,
-                "post": post,
-                "obs": obs,
-                "prev_action": prev_action,
-                "lagrange_lambda": float(lagrange_lambda),
-            }
+        self._keep_plan(tr, post, obs, prev_action, lagrange_lambda)
         shielded = torch.zeros(B, device=self.device)
         if self.safety is not None:  # the opt-in layer, after the method has chosen
             out = self.safety(action, tr.plan_cost, prev_action, obs, state["shield_left"] * (~first).float())
