@@ -142,6 +142,7 @@ def record(
     policy_path: str, density: str, episodes: int, seed_bank: int, seed: int = 0, progress: bool = True
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """``(arrays, meta)``: every decision of ``episodes`` evaluation episodes (module docstring)."""
+    from wmrmoe_ray.core.experts import EXPERT_NAMES
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
@@ -231,8 +232,8 @@ def record(
         "planner": dataclasses.asdict(pc),
         "lagrange_lambda": float(policy.lagrange_lambda),
         "dt": 1.0 / env_cfg.policy_frequency,
-        "layout": dataclasses.asdict(env.layout) if hasattr(env, "layout") else {},
-        "expert_names": ["rl", "memory", "rule"],
+        "layout": dataclasses.asdict(env.layout),
+        "expert_names": list(EXPERT_NAMES),
         "wall_s": time.perf_counter() - t0,
     }
     return arrays, meta

@@ -259,7 +259,7 @@ def sweep_trial_rows(sweep: Path) -> list[tuple[str, int, dict[str, np.ndarray]]
         if not rows:
             continue
         keys = ("env_steps", "episodes", *CURVE_METRICS, *ROUTING)
-        cols = {k: np.array([float(r.get(k, math.nan) or math.nan) for r in rows]) for k in keys}
+        cols = {k: np.array([math.nan if r.get(k) is None else float(r[k]) for r in rows]) for k in keys}
         for k in ROUTING:  # baselines report no routing: leave their columns out
             if np.isnan(cols[k]).all():
                 del cols[k]
