@@ -369,3 +369,40 @@ def test_collision_window_label():
     ts = np.arange(20)
     np.testing.assert_array_equal(wm_check.collision_within(ep, ts, 10), ts >= 10)
     np.testing.assert_array_equal(wm_check.collision_within(ep, ts, 1), ts == 19)
+
+
+def test_decode_errors_in_physical_units():
+    """k = 0 judges the reconstruction, k >= 1 the imagined step against o_{t+k}; the CV reference
+    is exact at k = 0; an empty nearest slot or a step past the episode's end is NaN, not 0."""
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+
+    off, scale = DEFAULT_LAYOUT.offsets_scales()
+    raw = np.zeros((4, 30))
+    raw[:, 1] = 4.0  # ego y [m]
+    raw[:, 2] = 25.0  # ego vx
+    raw[:, 6] = [20.0, 19.0, 18.0, 17.0]  # nearest neighbour dx [m], closing at 10 m/s
+    raw[:, 8] = -10.0
+    raw[:, 10] = 1.0  # its cos h: the slot holds a vehicle
+    obs = ((raw - off) / scale).astype(np.float32)
+    obs[3, 6:12] = 0.0  # ... but not at the last step
+    ts = np.array([0, 2])
+    recon = obs[ts].copy()
+    recon[0, 6] += 5.0 / scale[6]  # the reconstruction is 5 m off in dx at t = 0
+    decoded = np.stack([obs[1:3], np.stack([obs[3], obs[3]])])  # (2 starts, H = 2, D)
+    decoded[0, 0, 2] += 1.0 / scale[2]  # start 0, k = 1: 1 m/s off in ego vx
+    err = wm_check.decode_errors(obs, ts, recon, decoded, steps=(0, 1, 2, 5))
+    np.testing.assert_allclose(err["err/model/k0/nb0_dx_m"], [5.0, 0.0], atol=1e-4)
+    assert np.all(err["err/cv/k0/nb0_dx_m"] == 0.0) and np.all(err["err/cv/k0/ego_y_m"] == 0.0)
+    np.testing.assert_allclose(err["err/model/k1/ego_vx_mps"], [1.0, 0.0], atol=1e-4)
+    # constant velocity from o_0: dx 20 - 10 * 0.1 = 19 m, the real o_1's
+    assert err["err/cv/k1/nb0_dx_m"][0] == pytest.approx(0.0, abs=1e-4)
+    # start 2: at k = 1 the nearest slot is empty (NaN for nb0, the ego judged), k = 2 is past the end
+    assert np.isnan(err["err/model/k1/nb0_dx_m"][1]) and np.isnan(err["err/cv/k1/nb0_dy_m"][1])
+    assert np.isfinite(err["err/model/k1/ego_y_m"][1])
+    assert np.isnan(err["err/model/k2/ego_y_m"][1]) and np.isfinite(err["err/model/k2/ego_y_m"][0])
+    assert "err/model/k5/nb0_dx_m" not in err  # beyond the imagined horizon
+    means = wm_check.decode_error_means(err)
+    assert means["err/model/k0/nb0_dx_m"] == pytest.approx(2.5, abs=1e-4)
+    assert means["err/model/k1/nb0_dx_m"] == pytest.approx(0.0, abs=1e-4)  # the defined start only
+    table = "\n".join(wm_check.decode_error_table(means))
+    assert "| 0 | 0.00 / 0.00 | 0.00 / 0.00 | 2.50 / 0.00 |" in table and "nb0_dx_m model / CV" in table

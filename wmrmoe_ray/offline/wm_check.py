@@ -46,6 +46,7 @@ import math
 import platform
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -361,10 +362,71 @@ def world_model_predictions(
         state = expand_state(state, samples)
         windows = windows.repeat_interleave(samples, dim=0)
         roll = wm.rollout(state, windows, generator=g)
-        pred = wm.predict(wm.features(roll))
+        feat = wm.features(roll)
+        pred = wm.predict(feat)
         dc = discounted_sum(pred.cost, pred.cont, gamma_c).reshape(len(ts), samples).mean(1)
         term = (1.0 - pred.cont.prod(-1)).reshape(len(ts), samples).mean(1)
-    return {"dc": dc.numpy().astype(np.float64), "termination": term.numpy().astype(np.float64)}
+        recon = wm.decode(wm.features({k: v[0, tt] for k, v in posts.items()})).numpy()
+        decoded = wm.decode(feat).reshape(len(ts), samples, horizon, -1).mean(1).numpy()
+    out = {"dc": dc.numpy().astype(np.float64), "termination": term.numpy().astype(np.float64)}
+    out.update(decode_errors(ep["obs"], ts, recon, decoded))
+    return out
+
+
+# the decoded quantities judged against the observation, in physical units: name -> (column,
+# velocity column for the constant-velocity reference or None); ``nb0`` is the nearest neighbour
+DECODED = {"ego_y_m": (1, 3), "ego_vx_mps": (2, None), "nb0_dx_m": (6, 8), "nb0_dy_m": (7, 9)}
+DECODE_STEPS = (0, 1, 5, 15)  # k = 0: the posterior decoded against the observation it came from
+
+
+def decode_errors(
+    obs: np.ndarray,
+    ts: np.ndarray,
+    recon: np.ndarray,
+    decoded: np.ndarray,
+    dt: float = 0.1,
+    steps: tuple[int, ...] = DECODE_STEPS,
+) -> dict[str, np.ndarray]:
+    """Absolute errors ``err/<model|cv>/k<k>/<quantity>`` per start point (NaN where the step lies
+    past the episode's end or, for a neighbour quantity, the real slot is empty).
+
+    ``recon (n, D)`` decodes the posterior at ``t``; ``decoded (n, H, D)`` the imagined ``s_{t+k}``,
+    ``k = 1..H``, averaged over latent samples. The constant-velocity reference extrapolates
+    ``o_t``'s positions at their (relative) velocity; at ``k = 0`` it is exact.
+    """
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+
+    off, scale = DEFAULT_LAYOUT.offsets_scales()
+    phys = obs.astype(np.float64) * scale + off
+    now = phys[ts]
+    out: dict[str, np.ndarray] = {}
+    for k in steps:
+        if k > decoded.shape[1]:
+            continue
+        idx = ts + k
+        inside = idx < len(obs)
+        real = np.full_like(now, np.nan)
+        real[inside] = phys[idx[inside]]
+        norm = obs[np.minimum(idx, len(obs) - 1)]
+        present = inside & (norm[:, 10] ** 2 + norm[:, 11] ** 2 > 0.5)
+        model = (recon if k == 0 else decoded[:, k - 1]).astype(np.float64) * scale + off
+        for name, (col, vel) in DECODED.items():
+            mask = present if name.startswith("nb0") else inside
+            cv = now[:, col] + (now[:, vel] * k * dt if vel is not None else 0.0)
+            for who, value in (("model", model[:, col]), ("cv", cv)):
+                err = np.abs(value - real[:, col])
+                err[~mask] = np.nan
+                out[f"err/{who}/k{k}/{name}"] = err
+    return out
+
+
+def decode_error_means(pred: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean of every ``err/...`` array over the start points where it is defined."""
+    return {
+        key: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
+        for key, v in pred.items()
+        if key.startswith("err/")
+    }
 
 
 def constant_velocity_predictions(
@@ -510,7 +572,7 @@ def predict_heldout(
     real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
     if window is not None:
         real["collision_window"] = []
-    wm_p: dict[str, list[np.ndarray]] = {"dc": [], "termination": []}
+    wm_p: dict[str, list[np.ndarray]] = defaultdict(list)
     cv_p: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
     for i, ep in enumerate(tqdm(episodes, desc="open-loop evaluation", disable=not progress)):
         ts = start_points(ep, need, stride)
@@ -568,6 +630,7 @@ def evaluate(
             "mae_discounted_cost": float(np.abs(w["dc"] - r["dc"]).mean()),
             "predicted_discounted_cost_mean": float(w["dc"].mean()),
         },
+        "decode_errors": decode_error_means(w),
         "constant_velocity": {
             "spearman": spearman(c["dc"], r["dc"]),
             "auroc_collision": auroc(c["dc"], r["collision"]),
@@ -668,8 +731,30 @@ def markdown(results: dict[str, Any]) -> str:
         f"episodes ({results['data']['heldout']['collisions']} collisions, "
         f"{results['data']['heldout']['road_departures']} road departures).",
         "",
+        *decode_error_table(ev.get("decode_errors", {})),
     ]
     return "\n".join(lines)
+
+
+def decode_error_table(errors: dict[str, float]) -> list[str]:
+    """Markdown rows: mean absolute decoded error per step k, the model's beside constant velocity."""
+    if not errors:
+        return []
+    ks = sorted({int(key.split("/")[2][1:]) for key in errors})
+    head = " | ".join(f"{q} model / CV" for q in DECODED)
+    lines = [
+        "Decoded observation against the real one (mean absolute error; k = 0: the posterior's "
+        "reconstruction; nb0: the nearest neighbour slot where it holds a vehicle):",
+        "",
+        f"| k | {head} |",
+        "|---" * (1 + len(DECODED)) + "|",
+    ]
+    for k in ks:
+        model = [errors.get(f"err/model/k{k}/{q}", math.nan) for q in DECODED]
+        cv = [errors.get(f"err/cv/k{k}/{q}", math.nan) for q in DECODED]
+        cells = [f"{m:.2f} / {c:.2f}" for m, c in zip(model, cv, strict=True)]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 # -- checkpoint mode (--policy) ---------------------------------------------------------------------
@@ -973,6 +1058,7 @@ def evaluate_policy(
     out["world_model"]["auroc_collision_window_by_termination"] = auroc(
         pr["world_model"]["termination"], label
     )
+    out["decode_errors"] = decode_error_means(pr["world_model"])
     out["bootstrap_95"] = bootstrap_intervals(pr["episode"]["index"], figures, args.bootstrap, args.seed)
     out["eval_wall_s"] = time.perf_counter() - t0
     return out
@@ -1033,6 +1119,7 @@ def markdown_policy(results: dict[str, Any]) -> str:
         f"Other start points: predicted {f(ev['world_model']['other_predicted_cost'])}, "
         f"realised {f(ev['world_model']['other_realised_cost'])} mean H-step cost.",
         "",
+        *decode_error_table(ev.get("decode_errors", {})),
     ]
     return "\n".join(lines)
 
