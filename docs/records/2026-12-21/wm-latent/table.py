@@ -69,7 +69,33 @@ def probes() -> list[str]:
     return lines
 
 
+def on_planner_states() -> list[str]:
+    """The offline models judged on the held-out episodes of a checkpoint's own planner."""
+    base = HERE / "on-planner-states"
+    head = (
+        "| model (trained offline on the collect data) | Spearman | AUROC, collision within 15 [95 %] "
+        "| mean predicted / realised 15-step cost | recon ego vx (m/s) | recon nb0 dx (m) |"
+    )
+    lines = [head, "|---" * 6 + "|"]
+    for key, label in ROWS:
+        p = base / key / "results.json"
+        if not p.exists():
+            continue
+        ev = json.loads(p.read_text())["evaluation"]
+        m, e, ci = ev["world_model"], ev["decode_errors"], ev["bootstrap_95"]["world_model/auroc_collision"]
+        lines.append(
+            f"| {label} | {m['spearman']:.3f} | {m['auroc_collision']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] "
+            f"| {m['predicted_discounted_cost_mean']:.2f} / {ev['real_discounted_cost_mean']:.2f} "
+            f"| {e['err/model/k0/ego_vx_mps']:.2f} | {e['err/model/k0/nb0_dx_m']:.2f} |"
+        )
+    c = json.loads((base / "r1" / "results.json").read_text())["evaluation"]["constant_velocity"]
+    lines.append(f"| constant velocity | {c['spearman']:.3f} | {c['auroc_collision']:.3f} | | | |")
+    return lines
+
+
 if __name__ == "__main__":
     print("\n".join(variants()))
     print()
     print("\n".join(probes()))
+    print()
+    print("\n".join(on_planner_states()))
