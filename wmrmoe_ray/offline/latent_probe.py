@@ -63,11 +63,11 @@ def latent_parts(wm: Any, episodes: list[dict[str, np.ndarray]]) -> tuple[dict[s
 
 def errors(rec: Any, obs: Any) -> dict[str, float]:
     """Mean absolute error of ego y [m] and of the nearest neighbour's dx [m] (present slots)."""
-    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, present
 
     _, scale = DEFAULT_LAYOUT.offsets_scales()
-    present = obs[:, 10] ** 2 + obs[:, 11] ** 2 > 0.5
-    dx = ((rec[:, 6] - obs[:, 6]).abs()[present] * float(scale[6])).mean()
+    held = present(obs[:, 10], obs[:, 11])
+    dx = ((rec[:, 6] - obs[:, 6]).abs()[held] * float(scale[6])).mean()
     y = ((rec[:, 1] - obs[:, 1]).abs() * float(scale[1])).mean()
     return {"ego_y_m": float(y), "nb0_dx_m": float(dx)}
 

@@ -342,7 +342,8 @@ def real_targets(
 def world_model_predictions(
     wm: Any, ep: dict[str, np.ndarray], ts: np.ndarray, horizon: int, gamma_c: float, samples: int, seed: int
 ) -> dict[str, np.ndarray]:
-    """Posterior up to ``t``, then ``H`` imagined steps under the real actions, ``samples`` times."""
+    """Posterior up to ``t``, then ``H`` imagined steps under the real actions, ``samples`` times;
+    ``recon`` decodes the posterior at ``t``, ``decoded (n, H, D)`` the imagined states (sample mean)."""
     import torch
 
     from wmrmoe_ray.core.protocols import expand_state
@@ -356,6 +357,7 @@ def world_model_predictions(
         posts, _ = wm.observe(obs, prev, first, generator=g)
         tt = torch.as_tensor(ts)
         state = {k: v[0, tt] for k, v in posts.items()}
+        recon = wm.decode(wm.features(state)).numpy()
         act = torch.as_tensor(ep["action"])
         pad = torch.cat([act, torch.zeros(horizon, act.shape[1])])
         windows = pad[tt[:, None] + torch.arange(horizon)]  # (n, H, A); zeros past the episode's end
@@ -366,11 +368,13 @@ def world_model_predictions(
         pred = wm.predict(feat)
         dc = discounted_sum(pred.cost, pred.cont, gamma_c).reshape(len(ts), samples).mean(1)
         term = (1.0 - pred.cont.prod(-1)).reshape(len(ts), samples).mean(1)
-        recon = wm.decode(wm.features({k: v[0, tt] for k, v in posts.items()})).numpy()
         decoded = wm.decode(feat).reshape(len(ts), samples, horizon, -1).mean(1).numpy()
-    out = {"dc": dc.numpy().astype(np.float64), "termination": term.numpy().astype(np.float64)}
-    out.update(decode_errors(ep["obs"], ts, recon, decoded))
-    return out
+    return {
+        "dc": dc.numpy().astype(np.float64),
+        "termination": term.numpy().astype(np.float64),
+        "recon": recon,
+        "decoded": decoded,
+    }
 
 
 # the decoded quantities judged against the observation, in physical units: name -> (column,
@@ -384,6 +388,7 @@ def decode_errors(
     ts: np.ndarray,
     recon: np.ndarray,
     decoded: np.ndarray,
+    layout: Any = None,
     dt: float = 0.1,
     steps: tuple[int, ...] = DECODE_STEPS,
 ) -> dict[str, np.ndarray]:
@@ -392,11 +397,12 @@ def decode_errors(
 
     ``recon (n, D)`` decodes the posterior at ``t``; ``decoded (n, H, D)`` the imagined ``s_{t+k}``,
     ``k = 1..H``, averaged over latent samples. The constant-velocity reference extrapolates
-    ``o_t``'s positions at their (relative) velocity; at ``k = 0`` it is exact.
+    ``o_t``'s positions at their (relative) velocity over ``k`` steps of ``dt``; at ``k = 0`` it
+    is exact. ``layout``: the env's (default: ``DEFAULT_LAYOUT``).
     """
-    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, present
 
-    off, scale = DEFAULT_LAYOUT.offsets_scales()
+    off, scale = (layout or DEFAULT_LAYOUT).offsets_scales()
     phys = obs.astype(np.float64) * scale + off
     now = phys[ts]
     out: dict[str, np.ndarray] = {}
@@ -408,10 +414,10 @@ def decode_errors(
         real = np.full_like(now, np.nan)
         real[inside] = phys[idx[inside]]
         norm = obs[np.minimum(idx, len(obs) - 1)]
-        present = inside & (norm[:, 10] ** 2 + norm[:, 11] ** 2 > 0.5)
+        held = inside & present(norm[:, 10], norm[:, 11])
         model = (recon if k == 0 else decoded[:, k - 1]).astype(np.float64) * scale + off
         for name, (col, vel) in DECODED.items():
-            mask = present if name.startswith("nb0") else inside
+            mask = held if name.startswith("nb0") else inside
             cv = now[:, col] + (now[:, vel] * k * dt if vel is not None else 0.0)
             for who, value in (("model", model[:, col]), ("cv", cv)):
                 err = np.abs(value - real[:, col])
@@ -568,6 +574,7 @@ def predict_heldout(
     from tqdm import tqdm
 
     need = horizon if window is None else max(horizon, window)
+    layout = env_cfg.layout()
     episode_of: list[np.ndarray] = []
     real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
     if window is not None:
@@ -582,9 +589,12 @@ def predict_heldout(
         targets = real_targets(ep, ts, horizon, gamma_c)
         if window is not None:
             targets["collision_window"] = collision_within(ep, ts, window)
+        wm_pred = world_model_predictions(wm, ep, ts, horizon, gamma_c, samples, seed + i)
+        recon, decoded = wm_pred.pop("recon"), wm_pred.pop("decoded")
+        wm_pred.update(decode_errors(ep["obs"], ts, recon, decoded, layout, 1.0 / env_cfg.policy_frequency))
         for d, src in (
             (real, targets),
-            (wm_p, world_model_predictions(wm, ep, ts, horizon, gamma_c, samples, seed + i)),
+            (wm_p, wm_pred),
             (cv_p, constant_velocity_predictions(ep["obs"][ts], horizon, gamma_c, env_cfg)),
         ):
             for key, value in src.items():

@@ -22,17 +22,21 @@ ROWS = [
 ]
 
 
+def evaluations(base: Path):
+    """``(label, evaluation)`` of every row whose record exists under ``base``, in ROWS order."""
+    for key, label in ROWS:
+        p = base / key / "results.json"
+        if p.exists():
+            yield label, json.loads(p.read_text())["evaluation"]
+
+
 def variants() -> list[str]:
     head = (
         "| variant | Spearman | AUROC, collision within 15 | recon ego y (m) | recon nb0 dx (m) "
         "| k = 5 nb0 dx (m) | k = 15 nb0 dx (m) |"
     )
     lines = [head, "|---" * 7 + "|"]
-    for key, label in ROWS:
-        p = HERE / key / "results.json"
-        if not p.exists():
-            continue
-        ev = json.loads(p.read_text())["evaluation"]
+    for label, ev in evaluations(HERE):
         m, e = ev["world_model"], ev["decode_errors"]
         cells = [m["spearman"], m["auroc_collision"]]
         errs = [e[f"err/model/{k}"] for k in ("k0/ego_y_m", "k0/nb0_dx_m", "k5/nb0_dx_m", "k15/nb0_dx_m")]
@@ -77,11 +81,7 @@ def on_planner_states() -> list[str]:
         "| mean predicted / realised 15-step cost | recon ego vx (m/s) | recon nb0 dx (m) |"
     )
     lines = [head, "|---" * 6 + "|"]
-    for key, label in ROWS:
-        p = base / key / "results.json"
-        if not p.exists():
-            continue
-        ev = json.loads(p.read_text())["evaluation"]
+    for label, ev in evaluations(base):
         m, e, ci = ev["world_model"], ev["decode_errors"], ev["bootstrap_95"]["world_model/auroc_collision"]
         lines.append(
             f"| {label} | {m['spearman']:.3f} | {m['auroc_collision']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] "
