@@ -138,6 +138,11 @@ def test_unknown_keys_name_the_nearest_valid_one():
         ({"router": {"u_temperature": 0}}, r"router\.u_temperature=0\.0 is out of range"),
         ({"training": {"planner_start_steps": 10, "prefill_steps": 100}}, "raise planner_start_steps"),
         ({"training": {"prefill_steps": 4}}, "raise prefill_steps"),
+        (
+            {"training": {"recent_replay_fraction": 0.9}},
+            r"plus training\.recent_replay_fraction=0\.9 exceeds 1",
+        ),
+        ({"training": {"recent_replay_steps": 0}}, r"training\.recent_replay_steps=0 is out of range"),
         ({"planner": {"candidates": "many"}}, "must be an integer"),
     ],
 )

@@ -109,3 +109,30 @@ def test_cost_prioritised_replay_without_events_is_uniform():
     x = a.sample(8, 5)
     y = b.sample(8, 5, cost_fraction=0.5)
     assert np.array_equal(x["reward"], y["reward"])
+
+
+def test_recency_mixed_replay_draws_the_newest_rows():
+    rb = SequenceReplay(1_000, obs_dim=3, action_dim=2, seed=5)
+    for i in range(20):  # 800 rows; reward counts the row's age: the newest rows are 700..799
+        rb.add_episode(episode(40, 40 * i))
+    newest = 100
+    for _ in range(20):
+        batch = rb.sample(16, 8, recent_fraction=0.5, recent_steps=newest)
+        first = batch["reward"][:, 0]
+        assert (first[:8] >= 800 - newest).all()  # round(0.5 * 16) recent windows come first
+        assert (batch["reward"][:8, -1] <= 799).all()  # and end inside the stored rows
+    # uniform windows reach the old rows: the check above can fail
+    uniform = np.concatenate([rb.sample(16, 8)["reward"][:, 0] for _ in range(20)])
+    assert (uniform < 800 - newest).mean() > 0.5
+
+
+def test_recency_mixed_replay_shares_the_batch_with_cost_windows():
+    rb = SequenceReplay(400, obs_dim=3, action_dim=2, seed=6)
+    for i in range(8):
+        ep = episode(40, 40 * i)
+        ep["cost"] = ep["cost"].copy()
+        ep["cost"][5] = 5.0  # an early event in every episode: old ones included
+        rb.add_episode(ep)
+    batch = rb.sample(16, 8, cost_fraction=0.25, cost_threshold=1.0, recent_fraction=0.5, recent_steps=40)
+    assert (batch["cost"][:4] >= 1.0).any(axis=1).all()  # the cost windows stay first
+    assert (batch["reward"][4:12, 0] >= 280).all()  # then 8 windows inside the newest 40 rows

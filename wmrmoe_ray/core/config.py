@@ -80,6 +80,10 @@ class TrainingConfig:
     # whose cost is >= cost_replay_threshold (collisions and departures cost 5)
     cost_replay_fraction: float = 0.0
     cost_replay_threshold: float = 1.0
+    # recency-mixed replay (rllib/replay.py): this share of each batch's windows lies inside the
+    # newest recent_replay_steps rows (the current policy's data; docs/decisions/0010)
+    recent_replay_fraction: float = 0.0
+    recent_replay_steps: int = 10_000
     seed: int = 0
 
     def validate(self) -> None:
@@ -105,6 +109,14 @@ class TrainingConfig:
         check_range("training.imagine_starts", self.imagine_starts, 0)
         check_range("training.cost_replay_fraction", self.cost_replay_fraction, 0.0, 1.0)
         check_range("training.cost_replay_threshold", self.cost_replay_threshold, 0.0, lo_open=True)
+        check_range("training.recent_replay_fraction", self.recent_replay_fraction, 0.0, 1.0)
+        check_range("training.recent_replay_steps", self.recent_replay_steps, 1)
+        if self.cost_replay_fraction + self.recent_replay_fraction > 1.0:
+            raise ConfigError(
+                f"training.cost_replay_fraction={self.cost_replay_fraction} plus "
+                f"training.recent_replay_fraction={self.recent_replay_fraction} exceeds 1: the two shares "
+                "of a batch cannot overlap; lower one."
+            )
         check_range("training.seed", self.seed, 0)
         if self.planner_start_steps < self.prefill_steps:
             raise ConfigError(

@@ -315,6 +315,8 @@ class WMRMoE(Algorithm):
                 T,
                 cost_fraction=cfg.training.cost_replay_fraction,
                 cost_threshold=cfg.training.cost_replay_threshold,
+                recent_fraction=cfg.training.recent_replay_fraction,
+                recent_steps=cfg.training.recent_replay_steps,
             )
             learner_results = self.learner_group.update(
                 batch=SampleBatch(batch).as_multi_agent(), timesteps=timesteps

@@ -103,6 +103,8 @@ class SequenceReplay:
         batch_length: int,
         cost_fraction: float = 0.0,
         cost_threshold: float = 1.0,
+        recent_fraction: float = 0.0,
+        recent_steps: int = 0,
     ) -> dict[str, np.ndarray]:
         """``batch_size`` windows of ``batch_length`` consecutive rows: arrays ``(B, T, ...)``.
 
@@ -115,6 +117,11 @@ class SequenceReplay:
         are rare (about one per crashed episode), and a cost head fitted on uniform windows
         predicts too little cost just before them (docs/TRAINING.md). With no such row stored, all
         windows are uniform.
+
+        Recency-mixed replay: the next ``round(recent_fraction * batch_size)`` windows lie wholly
+        inside the newest ``recent_steps`` rows (all stored rows if fewer), so data from the current
+        policy makes up a fixed share of each batch however much older data the ring holds
+        (docs/decisions/0010).
         """
         if not self.can_sample(batch_length):
             raise ValueError(f"replay holds {self.size} rows, fewer than one window of {batch_length}")
@@ -130,6 +137,12 @@ class SequenceReplay:
                 ev = events[self.rng.integers(0, events.size, size=n_cost)]
                 pos = self.rng.integers(0, batch_length, size=n_cost)  # the event's place in the window
                 offsets[:n_cost] = np.clip(ev - pos, 0, last_start)
+        n_recent = min(round(recent_fraction * batch_size), batch_size - n_cost)
+        if n_recent > 0 and recent_steps > 0:
+            first_recent = max(0, last_start - max(recent_steps - batch_length, 0))
+            offsets[n_cost : n_cost + n_recent] = self.rng.integers(
+                first_recent, last_start + 1, size=n_recent
+            )
         starts = (oldest + offsets) % self.capacity
         idx = (starts[:, None] + np.arange(batch_length)[None, :]) % self.capacity
         out = {k: v[idx] for k, v in self.data.items()}
