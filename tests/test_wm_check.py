@@ -406,3 +406,38 @@ def test_decode_errors_in_physical_units():
     assert means["err/model/k1/nb0_dx_m"] == pytest.approx(0.0, abs=1e-4)  # the defined start only
     table = "\n".join(wm_check.decode_error_table(means))
     assert "| 0 | 0.00 / 0.00 | 0.00 / 0.00 | 2.50 / 0.00 |" in table and "nb0_dx_m model / CV" in table
+
+
+def test_offline_mode_evaluates_a_checkpoints_world_model(run_dir, tmp_path, one_thread):
+    from wmrmoe_ray.eval.checkpoint_policy import build_agent
+    from wmrmoe_ray.rllib.policy_file import load_policy_payload
+
+    data = tmp_path / "data"
+    assert wm_check.main(_args(data, "--train-updates", "1")) == 0
+    out = tmp_path / "judged"
+    argv = ["--out", str(out), "--data", str(data), "--model", str(run_dir), "--horizon", "5"]
+    assert wm_check.main([*argv, "--bootstrap", "0", "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["training"]["updates"] == 0 and res["training"]["loaded_from"] == str(run_dir)
+    agent, cfg, _ = build_agent(load_policy_payload(str(run_dir / "checkpoint")))
+    assert res["world_model_config"]["deter"] == cfg.world_model.deter  # the checkpoint's, not the default
+    again = wm_check.evaluate(
+        agent.parts.world_model.eval(),
+        wm_check.episodes_from_table(data / "heldout.parquet"),
+        5,
+        res["gamma_c"],
+        8,
+        1,
+        0,
+        CMDPConfig(),
+        False,
+        0,
+    )
+    assert again["world_model"] == pytest.approx(res["evaluation"]["world_model"], nan_ok=True)
+    # a directory without a policy file is refused before any work, naming the problem
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert (
+        wm_check.main([*argv[:-4], "--model", str(empty), "--out", str(tmp_path / "x"), "--no-progress"]) != 0
+    )
+    assert not (tmp_path / "x").exists()

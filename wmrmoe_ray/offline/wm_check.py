@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model",
         default=None,
-        help="world_model.pt of an earlier run: evaluate it, no training (needs --data)",
+        help="world_model.pt of an earlier run, or a `wmrmoe train` run directory or checkpoint (its world "
+        "model): evaluate it, no training (needs --data)",
     )
     add_assignments(
         p,
@@ -199,7 +200,10 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
             "--model needs --data (the episodes it is evaluated on).",
         ),
         (args.model is None or not args.method_set, "--model brings its own config; drop --method-set."),
-        (args.model is None or Path(args.model).is_file(), f"--model {args.model} is not a file."),
+        (
+            args.model is None or Path(args.model).exists(),
+            f"--model {args.model} does not exist; pass a world_model.pt or a `wmrmoe train` run directory.",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -220,7 +224,14 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
     collect_cfg = from_mapping(
         CollectConfig, parse_assignments(args.collect_set, "--collect-set", "env.density=high")
     )
-    return {"out": out, "data": data, "wm": wm_cfg, "collect": collect_cfg}
+    model = None
+    if args.model is not None:
+        try:
+            model = _load_model(args.model)
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise UsageError(f"--model {args.model}: {exc}") from None
+        wm_cfg = model[0]
+    return {"out": out, "data": data, "wm": wm_cfg, "collect": collect_cfg, "model": model}
 
 
 # -- data -------------------------------------------------------------------------------------------
@@ -771,6 +782,25 @@ def decode_error_table(errors: dict[str, float]) -> list[str]:
 _AGENTS: dict[str, tuple[Any, float]] = {}  # per process: checkpoint dir -> (agent, lambda)
 
 
+def _load_model(path: str) -> tuple[Any, Any]:
+    """``(world-model config, world model)`` of a ``world_model.pt`` or of a checkpoint's method."""
+    import torch
+
+    from wmrmoe_ray.core.strict_config import from_mapping
+    from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
+
+    if Path(path).is_dir():
+        from wmrmoe_ray.rllib.policy_file import resolve_checkpoint_dir
+
+        agent, cfg, _, _ = _load_agent(resolve_checkpoint_dir(path))
+        return cfg.world_model, agent.parts.world_model
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    wm_cfg = from_mapping(WorldModelConfig, ckpt["config"])
+    wm = RSSMWorldModel(wm_cfg)
+    wm.load_state_dict(ckpt["state_dict"])
+    return wm_cfg, wm
+
+
 def _load_agent(ckpt_dir: str) -> tuple[Any, Any, float, dict[str, Any]]:
     """``(agent, method config, lambda, env config)`` of a checkpoint; ValueError names the problem."""
     from wmrmoe_ray.eval.checkpoint_policy import build_agent
@@ -1221,8 +1251,8 @@ def run_policy(args: argparse.Namespace) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from wmrmoe_ray.core.strict_config import from_mapping, to_dict
-    from wmrmoe_ray.core.world_model import RSSMWorldModel, WorldModelConfig
+    from wmrmoe_ray.core.strict_config import to_dict
+    from wmrmoe_ray.core.world_model import RSSMWorldModel
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.offline.collect import collect, write_episodes
 
@@ -1263,10 +1293,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 wm, train_eps, args.train_updates, args.time_budget, args.seed, progress
             )
         else:
-            ckpt = torch.load(args.model, map_location="cpu", weights_only=True)
-            plan["wm"] = from_mapping(WorldModelConfig, ckpt["config"])
-            wm = RSSMWorldModel(plan["wm"])
-            wm.load_state_dict(ckpt["state_dict"])
+            wm = plan["model"][1]
             training = {"updates": 0, "wall_s": 0.0, "updates_per_s": math.nan, "loaded_from": args.model}
             training["history"] = []
         wm.eval()
