@@ -107,6 +107,7 @@ def test_end_to_end_tiny(tmp_path):
         ["--collect-set", "env.vehicle_count=3"],
         ["--data", "/nonexistent"],
         ["--model", "/nonexistent.pt"],
+        ["--heldout", "/nonexistent.parquet"],
         ["--bootstrap", "-1"],
     ],
 )
@@ -434,6 +435,14 @@ def test_offline_mode_evaluates_a_checkpoints_world_model(run_dir, tmp_path, one
         0,
     )
     assert again["world_model"] == pytest.approx(res["evaluation"]["world_model"], nan_ok=True)
+    # --heldout names the episodes directly: no --data needed to judge a model
+    alone = tmp_path / "alone"
+    argv2 = ["--out", str(alone), "--heldout", str(data / "heldout.parquet"), "--model", str(run_dir)]
+    assert wm_check.main([*argv2, "--horizon", "5", "--bootstrap", "0", "--no-progress"]) == 0
+    res2 = json.loads((alone / "results.json").read_text())
+    assert res2["evaluation"]["world_model"] == pytest.approx(res["evaluation"]["world_model"], nan_ok=True)
+    assert res2["data"]["dir"] is None and res2["data"]["train"]["episodes"] == 0
+    assert sorted(p.name for p in alone.iterdir()) == ["results.json", "results.md", "world_model.pt"]
     # a directory without a policy file is refused before any work, naming the problem
     empty = tmp_path / "empty"
     empty.mkdir()

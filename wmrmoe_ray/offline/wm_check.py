@@ -63,7 +63,16 @@ DEFAULT_HORIZON, DEFAULT_GAMMA_C = 15, 0.97  # without --policy (with it: the ch
 POLICY_TARGETS = {"auroc": 0.95, "pre_collision_ratio": 0.5}
 POLICY_RESULT_FILES = ("results.json", "results.md", "heldout.parquet")
 BEHAVIOURS = ("explore", "collect", "plan")
-TRAINING_ONLY = ("steps", "eval_steps", "train_updates", "time_budget", "data", "model", "method_set")
+TRAINING_ONLY = (
+    "steps",
+    "eval_steps",
+    "train_updates",
+    "time_budget",
+    "data",
+    "heldout",
+    "model",
+    "method_set",
+)
 POLICY_ONLY = (
     "episodes",
     "max_episodes",
@@ -83,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=60_000, help="training transitions to collect (%(default)s)")
     p.add_argument("--eval-steps", type=int, default=20_000, help="held-out transitions (%(default)s)")
     p.add_argument("--data", default=None, help="directory with train.parquet and heldout.parquet to reuse")
+    p.add_argument(
+        "--heldout",
+        default=None,
+        help="held-out episodes to judge on instead of --data's heldout.parquet: any heldout.parquet of "
+        "wm-check, e.g. a checkpoint's planner episodes from --policy ... --behaviour plan",
+    )
     p.add_argument("--train-updates", type=int, default=3_000, help="world-model updates (%(default)s)")
     p.add_argument(
         "--time-budget",
@@ -196,8 +211,12 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
         (args.eval_stride >= 1, "--eval-stride must be >= 1."),
         (args.bootstrap >= 0, "--bootstrap must be >= 0."),
         (
-            args.model is None or args.data is not None,
-            "--model needs --data (the episodes it is evaluated on).",
+            args.model is None or args.data is not None or args.heldout is not None,
+            "--model needs --data or --heldout (the episodes it is evaluated on).",
+        ),
+        (
+            args.heldout is None or Path(args.heldout).is_file(),
+            f"--heldout {args.heldout} is not a file; pass a heldout.parquet written by wm-check.",
         ),
         (args.model is None or not args.method_set, "--model brings its own config; drop --method-set."),
         (
@@ -217,7 +236,9 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
     data = None
     if args.data is not None:
         data = Path(args.data)
-        missing = [f for f in ("train.parquet", "heldout.parquet") if not (data / f).exists()]
+        wanted = ("train.parquet",) if args.model is None else ()
+        wanted += ("heldout.parquet",) if args.heldout is None else ()
+        missing = [f for f in wanted if not (data / f).exists()]
         if missing:
             raise UsageError(f"--data {data} lacks {', '.join(missing)} (written by an earlier wm-check).")
     wm_cfg = from_mapping(WorldModelConfig, parse_assignments(args.method_set, "--method-set", "deter=64"))
@@ -1263,20 +1284,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     progress = not args.no_progress
     t_start = time.perf_counter()
     collect_wall = 0.0
-    if plan["data"] is None:
+    data_dir = plan["data"]
+    if data_dir is None and args.model is None:
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         for name, steps, heldout in (("train", args.steps, False), ("heldout", args.eval_steps, True)):
+            if heldout and args.heldout is not None:
+                continue
             eps = collect(plan["collect"], steps, args.seed, heldout, args.workers, progress)
             write_episodes(out / f"{name}.parquet", eps)
         collect_wall = time.perf_counter() - t0
         data_dir = out
-    else:
-        data_dir = plan["data"]
-    train_eps = episodes_from_table(data_dir / "train.parquet")
-    heldout_eps = episodes_from_table(data_dir / "heldout.parquet")
+    heldout_file = Path(args.heldout) if args.heldout is not None else data_dir / "heldout.parquet"
+    train_file = None if data_dir is None else data_dir / "train.parquet"
+    train_eps = episodes_from_table(train_file) if train_file is not None and train_file.exists() else []
+    heldout_eps = episodes_from_table(heldout_file)
     train_stats, heldout_stats = episode_stats(train_eps), episode_stats(heldout_eps)
-    if train_stats["steps"] < MIN_TRAIN_STEPS:
+    if args.model is None and train_stats["steps"] < MIN_TRAIN_STEPS:
         print(
             f"wm-check: note: {train_stats['steps']} training steps < {MIN_TRAIN_STEPS}; "
             "this run does not have the acceptance size.",
@@ -1329,7 +1353,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "targets": TARGETS,
         "targets_met": met,
         "data": {
-            "dir": str(data_dir),
+            "dir": None if data_dir is None else str(data_dir),
+            "heldout_file": str(heldout_file),
             "train": train_stats,
             "heldout": heldout_stats,
             "collect_wall_s": collect_wall,
