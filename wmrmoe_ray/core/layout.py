@@ -77,6 +77,12 @@ class Layout:
         scale = np.array(ego_scale + nb_scale * self.n_neighbours, dtype=np.float64)
         return off, scale
 
+    def to_physical(self, norm: Any) -> np.ndarray:
+        """Normalised observations ``(..., obs_dim)`` -> physical units (float64), ``norm * scale + offset``
+        (clipped features stay at the clip)."""
+        off, scale = self.offsets_scales()
+        return np.asarray(norm, dtype=np.float64) * scale + off
+
     def action_to_physical(self, action: Any) -> tuple[Any, Any]:
         """``[a, delta]`` in [-1, 1] -> (acceleration [m/s^2], steering [rad]) (highway-env lmap)."""
         a_lo, a_hi = self.accel_range

@@ -434,8 +434,8 @@ def decode_errors(
     """
     from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, present
 
-    off, scale = (layout or DEFAULT_LAYOUT).offsets_scales()
-    phys = obs.astype(np.float64) * scale + off
+    layout = layout or DEFAULT_LAYOUT
+    phys = layout.to_physical(obs)
     now = phys[ts]
     out: dict[str, np.ndarray] = {}
     for k in steps:
@@ -447,7 +447,7 @@ def decode_errors(
         real[inside] = phys[idx[inside]]
         norm = obs[np.minimum(idx, len(obs) - 1)]
         held = inside & present(norm[:, 10], norm[:, 11])
-        model = (recon if k == 0 else decoded[:, k - 1]).astype(np.float64) * scale + off
+        model = layout.to_physical(recon if k == 0 else decoded[:, k - 1])
         for name, (col, vel) in DECODED.items():
             mask = held if name.startswith("nb0") else inside
             cv = now[:, col] + (now[:, vel] * k * dt if vel is not None else 0.0)
@@ -476,8 +476,7 @@ def constant_velocity_predictions(
     from wmrmoe_ray.envs.scene import Scene
 
     layout = env_cfg.layout()
-    off, scale = layout.offsets_scales()
-    raw = obs.astype(np.float64) * scale + off
+    raw = layout.to_physical(obs)
     k = layout.n_neighbours
     nb_norm = obs[:, FEATURES_PER_VEHICLE:].reshape(-1, k, FEATURES_PER_VEHICLE)
     present = nb_norm[..., 4] ** 2 + nb_norm[..., 5] ** 2 > 0.5

@@ -271,9 +271,6 @@ def routing_summary(a: dict[str, np.ndarray], episode: int) -> dict[str, Any]:
 
 
 # -- rollout fidelity ---------------------------------------------------------------------
-def _physical(norm: np.ndarray, layout: Layout) -> np.ndarray:
-    off, scale = layout.offsets_scales()
-    return norm.astype(np.float64) * scale + off
 
 
 def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
@@ -290,12 +287,12 @@ def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
         for dt_back in range(PRE_CRASH):
             if (e, tc - dt_back) in index:
                 pre[index[(e, tc - dt_back)]] = True
-    now = _physical(a["obs"], layout)
+    now = layout.to_physical(a["obs"])
     quantities = {"ego_y_m": 1, "ego_vx_mps": 2, "nb_dx_m": 6, "nb_dy_m": 7}
     velocity = {"ego_y_m": 3, "ego_vx_mps": None, "nb_dx_m": 8, "nb_dy_m": 9}
     rows_out = []
     if "recon_obs" in a:  # k = 0: the posterior decoded against the observation it came from
-        rec = _physical(a["recon_obs"].astype(np.float32), layout)
+        rec = layout.to_physical(a["recon_obs"].astype(np.float32))
         present = (a["obs"][:, 10] ** 2 + a["obs"][:, 11] ** 2) > 0.5
         row0: dict[str, Any] = {"k": 0, "decisions": len(a["t"])}
         for name, col in quantities.items():
@@ -312,8 +309,8 @@ def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
         ok = np.array([r is not None for r in real_rows])
         src = np.flatnonzero(ok)
         tgt = np.array([real_rows[r] for r in src], dtype=int)
-        real = _physical(a["next_obs"][tgt], layout)
-        pred = _physical(a["pred_obs"][src, k - 1].astype(np.float32), layout)
+        real = layout.to_physical(a["next_obs"][tgt])
+        pred = layout.to_physical(a["pred_obs"][src, k - 1].astype(np.float32))
         present = (a["next_obs"][tgt, 10] ** 2 + a["next_obs"][tgt, 11] ** 2) > 0.5
         row: dict[str, Any] = {"k": k, "decisions": len(src)}
         for name, col in quantities.items():
