@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--model",
         default=None,
         help="world_model.pt of an earlier run, or a `wmrmoe train` run directory or checkpoint (its world "
-        "model): evaluate it, no training (needs --data)",
+        "model): evaluate it, no training (needs --data or --heldout)",
     )
     add_assignments(
         p,
@@ -472,6 +472,7 @@ def constant_velocity_predictions(
 ) -> dict[str, np.ndarray]:
     """Constant-velocity extrapolation of the observed scene (module docstring), ``obs (n, D)``."""
     from wmrmoe_ray.core.layout import FEATURES_PER_VEHICLE, VEHICLE_LENGTH, VEHICLE_WIDTH
+    from wmrmoe_ray.core.layout import present as layout_present
     from wmrmoe_ray.envs.risk import drf_cost
     from wmrmoe_ray.envs.scene import Scene
 
@@ -479,7 +480,7 @@ def constant_velocity_predictions(
     raw = layout.to_physical(obs)
     k = layout.n_neighbours
     nb_norm = obs[:, FEATURES_PER_VEHICLE:].reshape(-1, k, FEATURES_PER_VEHICLE)
-    present = nb_norm[..., 4] ** 2 + nb_norm[..., 5] ** 2 > 0.5
+    present = layout_present(nb_norm[..., 4], nb_norm[..., 5])
     nb = raw[:, FEATURES_PER_VEHICLE:].reshape(-1, k, FEATURES_PER_VEHICLE)
     dt = 1.0 / env_cfg.policy_frequency
     left, right = layout.road_edges

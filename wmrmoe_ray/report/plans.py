@@ -47,6 +47,7 @@ import numpy as np
 
 from wmrmoe_ray.core.experts import EXPERT_NAMES
 from wmrmoe_ray.core.layout import Layout
+from wmrmoe_ray.core.layout import present as layout_present
 
 MODE_WEIGHT = 0.1  # a component of at least this weight is a mode
 DISTINCT = 2.0  # pooled standard deviations between two distinct modes
@@ -293,7 +294,7 @@ def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
     rows_out = []
     if "recon_obs" in a:  # k = 0: the posterior decoded against the observation it came from
         rec = layout.to_physical(a["recon_obs"].astype(np.float32))
-        present = (a["obs"][:, 10] ** 2 + a["obs"][:, 11] ** 2) > 0.5
+        present = layout_present(a["obs"][:, 10], a["obs"][:, 11])
         row0: dict[str, Any] = {"k": 0, "decisions": len(a["t"])}
         for name, col in quantities.items():
             mask = present if name.startswith("nb_") else np.ones(len(a["t"]), dtype=bool)
@@ -311,7 +312,7 @@ def fidelity(a: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
         tgt = np.array([real_rows[r] for r in src], dtype=int)
         real = layout.to_physical(a["next_obs"][tgt])
         pred = layout.to_physical(a["pred_obs"][src, k - 1].astype(np.float32))
-        present = (a["next_obs"][tgt, 10] ** 2 + a["next_obs"][tgt, 11] ** 2) > 0.5
+        present = layout_present(a["next_obs"][tgt, 10], a["next_obs"][tgt, 11])
         row: dict[str, Any] = {"k": k, "decisions": len(src)}
         for name, col in quantities.items():
             mask = present if name.startswith("nb_") else np.ones(len(src), dtype=bool)
