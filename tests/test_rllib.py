@@ -403,6 +403,22 @@ def test_a_long_learner_catch_up_reports_its_progress_in_tenths(ray_local, monke
         algo.stop()
 
 
+def test_planner_training_ratio_sets_the_updates_after_the_planner_starts(ray_local):
+    # debug B x T = 16: ratio 16 is one update per env step before the start, 48 three after it
+    method = {"training": {"prefill_steps": 16, "planner_start_steps": 40, "training_ratio": 16.0}}
+    method["training"]["planner_training_ratio"] = 48.0
+    algo = build(method, cpus_per_runner=0.5)
+    try:
+        counts = []
+        for _ in range(3):  # 20 env steps per iteration: 20, 40, 60
+            result = algo.train()
+            counts.append((int(result["wmrmoe/env_steps"]), int(result["wmrmoe/learner_updates"])))
+        # the learner catches up to what is owed: 40 x 1 + 20 x 3 (one ratio throughout: 60)
+        assert counts[-1] == (60, 100), counts
+    finally:
+        algo.stop()
+
+
 def test_overlap_sampling_without_remote_runners_samples_sequentially(ray_local):
     """num_env_runners=0: nothing to pipeline; the local runner samples one fragment per iteration."""
     algo = build(runners=0, overlap_sampling=True)

@@ -154,6 +154,30 @@ def test_start_points_and_real_targets():
     assert real["dc"][9] == pytest.approx(5.1)
     assert real["dc"][8] == pytest.approx(0.1 + 0.5 * 5.1)
     np.testing.assert_array_equal(real["collision"], ts >= 6)
+    # the collision is on arriving at o_10: k = 10 - t steps ahead, 0 where it lies beyond H = 4
+    np.testing.assert_array_equal(real["steps_to_collision"], np.where(ts >= 6, 10 - ts, 0))
+
+
+def test_clipped_closing_speed_counts_vehicles_ahead_at_the_clip():
+    obs = np.zeros((4, 30), dtype=np.float32)
+    obs[:, 6 + 4] = 1.0  # neighbour slot 0 holds a vehicle (cos h = 1)
+    obs[:, 6] = [0.2, 0.2, -0.2, 0.2]  # ahead, ahead, behind, ahead
+    obs[:, 8] = [-1.0, -0.9, -1.0, -1.0]  # closing at the clip, slower, behind at the clip, at the clip
+    obs[3, 6 + 4] = 0.0  # ... but slot 0 of the last row is empty
+    np.testing.assert_array_equal(wm_check.clipped_closing(obs), [True, False, False, False])
+
+
+def test_auroc_by_steps_to_collision():
+    lead = np.array([0, 0, 0, 0, 1, 2, 4, 12])
+    # a score that sees the near collisions only: above every negative at k <= 2, below them after
+    score = np.array([0.2, 0.3, 0.4, 0.5, 0.9, 0.8, 0.35, 0.1])
+    by = wm_check.auroc_by_lead(score, lead, 15)
+    assert list(by) == ["1-2", "3-5", "6-10", "11-15"]
+    assert by["1-2"] == {"positives": 2, "auroc": 1.0}
+    assert by["3-5"] == {"positives": 1, "auroc": 0.5}  # 0.35 beats two of the four negatives
+    assert by["6-10"]["positives"] == 0 and np.isnan(by["6-10"]["auroc"])
+    assert by["11-15"] == {"positives": 1, "auroc": 0.0}
+    assert list(wm_check.auroc_by_lead(score, lead, 4)) == ["1-2", "3-4"]  # buckets end at H
 
 
 def test_constant_velocity_reference():

@@ -37,6 +37,10 @@ DELEGATED = {
         "a baseline's learner on a standard gymnasium task (SAC on Pendulum-v1)",
     ),
     "wm-check": ("wmrmoe_ray.offline.wm_check", "offline world-model prediction check"),
+    "wm-finetune": (
+        "wmrmoe_ray.offline.wm_finetune",
+        "more world-model updates on a checkpoint's own replay (judge them with wm-check --model)",
+    ),
     "report curves": ("wmrmoe_ray.report.curves:curves_main", "learning curves of a training run"),
     "report table": ("wmrmoe_ray.report.table", "one table of saved evaluation summaries (results/)"),
     "report replay": ("wmrmoe_ray.report.replay", "an evaluated episode as an animated bird's-eye GIF"),

@@ -63,6 +63,9 @@ class TrainingConfig:
     prefill_aggressive_v0: float = 36.0  # [m/s] its desired speed
     prefill_aggressive_headway: float = 0.4  # [s] its time headway
     planner_start_steps: int = 10_000  # env steps before the planner acts (world model warm by then)
+    # replayed steps per env step sampled from the planner's start on (0: training_ratio); more
+    # updates per planned step let the model learn the planner's own states sooner (docs/decisions/0011)
+    planner_training_ratio: float = 0.0
     explore_noise: float = 0.0  # std of Gaussian noise on the planned action while training
     # J_c of the dual step (lagrange.py): "critic" the cost critic's mean value on the imagination
     # start states (the paper's E[v_c(s_k)] over replayed states), "episode_starts" its mean value
@@ -86,9 +89,20 @@ class TrainingConfig:
     recent_replay_steps: int = 10_000
     seed: int = 0
 
+    def target_updates(self, env_steps: int, replayed_per_update: int) -> int:
+        """Learner updates owed after ``env_steps`` sampled: ``training_ratio`` replayed steps per env
+        step up to the planner's start, ``planner_training_ratio`` (if set) per env step after it."""
+        if not self.planner_training_ratio:
+            return int(self.training_ratio * env_steps / replayed_per_update)
+        late = self.planner_training_ratio
+        early_steps = min(env_steps, self.planner_start_steps)
+        replayed = self.training_ratio * early_steps + late * (env_steps - early_steps)
+        return int(replayed / replayed_per_update)
+
     def validate(self) -> None:
         check_range("training.replay_capacity", self.replay_capacity, 1)
         check_range("training.training_ratio", self.training_ratio, 0.0, lo_open=True)
+        check_range("training.planner_training_ratio", self.planner_training_ratio, 0.0)
         check_range("training.prefill_steps", self.prefill_steps, 0)
         check_range("training.prefill_noise", self.prefill_noise, 0.0, 2.0)
         check_range("training.prefill_burst_prob", self.prefill_burst_prob, 0.0, 1.0)

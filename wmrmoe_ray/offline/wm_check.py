@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from wmrmoe_ray.cli.common import UsageError, add_assignments, parse_assignments
+from wmrmoe_ray.core.layout import FEATURES_PER_VEHICLE, Layout, present
 
 TARGETS = {"spearman": 0.7, "auroc": 0.9}
 MIN_TRAIN_STEPS = 20_000
@@ -281,13 +282,31 @@ def episodes_from_table(path: Path) -> list[dict[str, np.ndarray]]:
     return out
 
 
+def clipped_closing(obs: np.ndarray) -> np.ndarray:
+    """``(n,)`` bool: a vehicle ahead closes on the ego at the observation's clip or faster (its
+    normalised relative speed at -1: the observation cannot tell 20 m/s from more)."""
+    nb = obs[:, FEATURES_PER_VEHICLE:].reshape(len(obs), -1, FEATURES_PER_VEHICLE)
+    ahead = present(nb[..., 4], nb[..., 5]) & (nb[..., 0] > 0)
+    return (ahead & (nb[..., 2] <= -0.999)).any(-1)
+
+
 def episode_stats(episodes: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    if not episodes:
+        return {"episodes": 0, "steps": 0, "collisions": 0, "road_departures": 0, "cost_ge_1_steps": 0}
+    obs = np.concatenate([e["obs"] for e in episodes])
+    pre = [e["obs"][max(0, len(e["obs"]) - 11) : -1] for e in episodes if e["crashed"][-1]]
     return {
         "episodes": len(episodes),
         "steps": int(sum(len(e["obs"]) - 1 for e in episodes)),
         "collisions": int(sum(e["crashed"][-1] for e in episodes)),
         "road_departures": int(sum(e["offroad"][-1] and not e["crashed"][-1] for e in episodes)),
         "cost_ge_1_steps": int(sum((e["cost"] >= 1).sum() for e in episodes)),
+        "ego_speed_median_mps": float(np.median(Layout().to_physical(obs)[:, 2])),
+        "clipped_closing_share": float(clipped_closing(obs).mean()),
+        # the 10 observations before each collision
+        "clipped_closing_share_pre_collision": (
+            float(clipped_closing(np.concatenate(pre)).mean()) if pre else math.nan
+        ),
     }
 
 
@@ -361,14 +380,39 @@ def real_targets(
 ) -> dict[str, np.ndarray]:
     steps = len(ep["obs"]) - 1
     disc = gamma_c ** np.arange(horizon)
-    dc, col, event = [], [], []
+    dc, col, event, lead = [], [], [], []
     for t in ts:
         hi = min(t + 1 + horizon, steps + 1)
         c = ep["cost"][t + 1 : hi]
+        crashed = ep["crashed"][t + 1 : hi]
         dc.append(float((disc[: len(c)] * c).sum()))
-        col.append(bool(ep["crashed"][t + 1 : hi].any()))
-        event.append(bool((ep["crashed"][t + 1 : hi] | ep["offroad"][t + 1 : hi]).any()))
-    return {"dc": np.asarray(dc), "collision": np.asarray(col), "event": np.asarray(event)}
+        col.append(bool(crashed.any()))
+        event.append(bool((crashed | ep["offroad"][t + 1 : hi]).any()))
+        lead.append(int(np.argmax(crashed)) + 1 if crashed.any() else 0)
+    return {
+        "dc": np.asarray(dc),
+        "collision": np.asarray(col),
+        "event": np.asarray(event),
+        "steps_to_collision": np.asarray(lead, dtype=np.int64),  # k of o_{t+k}, 0: none within H
+    }
+
+
+# lead-time buckets [steps] of the AUROC by steps to the collision (each against all negatives)
+LEAD_BUCKETS = ((1, 2), (3, 5), (6, 10), (11, 15))
+
+
+def auroc_by_lead(score: np.ndarray, lead: np.ndarray, horizon: int) -> dict[str, dict[str, float]]:
+    """AUROC of ``score`` for "a collision k steps ahead" per bucket of k, against every start
+    point with no collision within H: how far ahead a predictor sees the collisions it ranks."""
+    neg = lead == 0
+    out = {}
+    for lo, hi in LEAD_BUCKETS:
+        if lo > horizon:
+            break
+        pos = (lead >= lo) & (lead <= min(hi, horizon))
+        m = neg | pos
+        out[f"{lo}-{min(hi, horizon)}"] = {"positives": int(pos.sum()), "auroc": auroc(score[m], pos[m])}
+    return out
 
 
 def world_model_predictions(
@@ -608,7 +652,7 @@ def predict_heldout(
     need = horizon if window is None else max(horizon, window)
     layout = env_cfg.layout()
     episode_of: list[np.ndarray] = []
-    real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": []}
+    real: dict[str, list[np.ndarray]] = {"dc": [], "collision": [], "event": [], "steps_to_collision": []}
     if window is not None:
         real["collision_window"] = []
     wm_p: dict[str, list[np.ndarray]] = defaultdict(list)
@@ -673,6 +717,10 @@ def evaluate(
             "predicted_discounted_cost_mean": float(w["dc"].mean()),
         },
         "decode_errors": decode_error_means(w),
+        "auroc_by_steps_to_collision": {
+            "world_model": auroc_by_lead(w["dc"], r["steps_to_collision"], horizon),
+            "constant_velocity": auroc_by_lead(c["dc"], r["steps_to_collision"], horizon),
+        },
         "constant_velocity": {
             "spearman": spearman(c["dc"], r["dc"]),
             "auroc_collision": auroc(c["dc"], r["collision"]),
@@ -774,8 +822,26 @@ def markdown(results: dict[str, Any]) -> str:
         f"{results['data']['heldout']['road_departures']} road departures).",
         "",
         *decode_error_table(ev.get("decode_errors", {})),
+        *lead_table(ev.get("auroc_by_steps_to_collision", {})),
     ]
     return "\n".join(lines)
+
+
+def lead_table(by_lead: dict[str, dict[str, dict[str, float]]]) -> list[str]:
+    """Markdown rows: the AUROC by steps to the collision, the model's beside constant velocity."""
+    if not by_lead:
+        return []
+    lines = [
+        "AUROC by steps to the collision (positives k steps ahead against every start point with no "
+        "collision within H):",
+        "",
+        "| k (steps) | positives | world model | constant velocity |",
+        "|---|---|---|---|",
+    ]
+    for bucket, fig in by_lead["world_model"].items():
+        cv = by_lead["constant_velocity"][bucket]["auroc"]
+        lines.append(f"| {bucket} | {fig['positives']} | {fig['auroc']:.3f} | {cv:.3f} |")
+    return [*lines, ""]
 
 
 def decode_error_table(errors: dict[str, float]) -> list[str]:
@@ -1120,6 +1186,10 @@ def evaluate_policy(
         pr["world_model"]["termination"], label
     )
     out["decode_errors"] = decode_error_means(pr["world_model"])
+    lead = pr["real"]["steps_to_collision"]
+    out["auroc_by_steps_to_collision"] = {
+        name: auroc_by_lead(pr[name]["dc"], lead, horizon) for name in ("world_model", "constant_velocity")
+    }
     out["bootstrap_95"] = bootstrap_intervals(pr["episode"]["index"], figures, args.bootstrap, args.seed)
     out["eval_wall_s"] = time.perf_counter() - t0
     return out
@@ -1181,6 +1251,7 @@ def markdown_policy(results: dict[str, Any]) -> str:
         f"realised {f(ev['world_model']['other_realised_cost'])} mean H-step cost.",
         "",
         *decode_error_table(ev.get("decode_errors", {})),
+        *lead_table(ev.get("auroc_by_steps_to_collision", {})),
     ]
     return "\n".join(lines)
 

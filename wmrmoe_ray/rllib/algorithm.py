@@ -301,7 +301,7 @@ class WMRMoE(Algorithm):
         B, T = cfg.world_model.batch_size, cfg.world_model.seq_len
         owed = 0
         if self._env_steps >= cfg.training.prefill_steps and self.replay.can_sample(T):
-            owed = int(cfg.training.training_ratio * self._env_steps / (B * T)) - self._updates_done
+            owed = cfg.training.target_updates(self._env_steps, B * T) - self._updates_done
         timesteps = {
             NUM_ENV_STEPS_SAMPLED_LIFETIME: self._env_steps,
             "episode_discounted_cost_mean": (
