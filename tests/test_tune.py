@@ -134,6 +134,25 @@ def test_resume_with_a_changed_spec_is_refused_naming_the_difference(tmp_path, c
     assert main([*args, "--address", "127.0.0.1:1"]) == 2
     err = capsys.readouterr().err
     assert "spec differs" not in err and "127.0.0.1:1" in err
+    # a sweep saved before a setting existed resumes: the missing key is taken at its default
+    older = spec_dict(spec)
+    del older["budget"]["checkpoint_every_s"]
+    (out / "spec.json").write_text(json.dumps(older, default=str))
+    assert main([*args, "--address", "127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert "spec differs" not in err and "127.0.0.1:1" in err
+    # ... but not where the new setting differs from that default
+    assert main([*args, "--spec-set", "budget.checkpoint_every_s=60", "--address", "127.0.0.1:1"]) == 2
+    assert "budget.checkpoint_every_s: 300.0 -> 60" in capsys.readouterr().err
+
+
+def test_trial_checkpoints_by_iterations_and_by_time():
+    from wmrmoe_ray.tune.spec import Budget
+
+    b = Budget(checkpoint_every=10, checkpoint_every_s=300.0)
+    assert b.checkpoint_due(20, 5.0) and not b.checkpoint_due(21, 299.0)
+    assert b.checkpoint_due(21, 300.0)  # a slow trial saves every 5 minutes whatever its iteration
+    assert not Budget(checkpoint_every=10, checkpoint_every_s=0.0).checkpoint_due(21, 1e9)  # 0: off
 
 
 def test_the_dh_search_draws_its_samples_from_its_seed(monkeypatch):

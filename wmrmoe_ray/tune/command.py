@@ -105,6 +105,20 @@ def spec_differences(before: dict[str, Any], now: dict[str, Any]) -> list[str]:
     ]
 
 
+def _with_defaults(saved: dict[str, Any]) -> dict[str, Any]:
+    """A saved spec with the keys added since it was written at their defaults (so that a sweep
+    started before a new setting existed resumes); as saved where it no longer parses."""
+    import json
+
+    from wmrmoe_ray.core.strict_config import ConfigError, from_mapping
+    from wmrmoe_ray.tune.spec import SweepSpec, spec_dict
+
+    try:
+        return json.loads(json.dumps(spec_dict(from_mapping(SweepSpec, saved)), default=str))
+    except (ConfigError, TypeError, ValueError):
+        return saved
+
+
 def _check_same_spec(out: Path, spec: Any) -> None:
     import json
 
@@ -119,7 +133,7 @@ def _check_same_spec(out: Path, spec: Any) -> None:
     else:
         saved = json.loads(saved_file.read_text())
     now = json.loads(json.dumps(spec_dict(spec), default=str))
-    diff = spec_differences(saved, now) if saved is not None else []
+    diff = spec_differences(_with_defaults(saved), now) if saved is not None else []
     if diff:
         raise UsageError(
             f"--resume: the sweep spec differs from the one {out} started with ("

@@ -44,11 +44,20 @@ class Budget:
     eval_episodes: int = 100  # per density per trial
     densities: tuple[str, ...] = ("low", "medium", "high")
     checkpoint_every: int = 10  # training iterations between trial checkpoints
+    # ... and at most this many seconds between them (0: iterations only): a stopped sweep
+    # continues from a trial's last checkpoint, so this bounds the training a stop throws away
+    checkpoint_every_s: float = 300.0
+
+    def checkpoint_due(self, iteration: int, seconds_since: float) -> bool:
+        """Whether a trial saves a checkpoint after ``iteration``, ``seconds_since`` its last one."""
+        by_time = self.checkpoint_every_s > 0 and seconds_since >= self.checkpoint_every_s
+        return iteration % self.checkpoint_every == 0 or by_time
 
     def validate(self) -> None:
         check_range("budget.stop_env_steps", self.stop_env_steps, 1)
         check_range("budget.eval_episodes", self.eval_episodes, 0)
         check_range("budget.checkpoint_every", self.checkpoint_every, 1)
+        check_range("budget.checkpoint_every_s", self.checkpoint_every_s, 0.0)
         if not self.densities:
             raise ConfigError("budget.densities is empty; list e.g. [low, medium, high].")
         for d in self.densities:

@@ -113,7 +113,7 @@ def train_trial(config: dict[str, Any]) -> None:
             {r["node_id"] for r in runner_locations(algo)} or {ray.get_runtime_context().get_node_id()}
         )
         trial_node = ray.get_runtime_context().get_node_id()  # where this trial's learner runs
-        t0 = time.perf_counter()
+        t0 = last_save = time.perf_counter()
         stop = spec.budget.stop_env_steps
         while algo._env_steps < stop:
             _inject_faults(seed, checkpointed)
@@ -123,13 +123,14 @@ def train_trial(config: dict[str, Any]) -> None:
             row["trial_node"] = trial_node
             row["restored_env_steps"] = restored_env_steps  # 0 unless it continued a checkpoint
             done = algo._env_steps >= stop
-            if done or algo.iteration % spec.budget.checkpoint_every == 0:
+            if done or spec.budget.checkpoint_due(algo.iteration, time.perf_counter() - last_save):
                 with tempfile.TemporaryDirectory() as tmp:
                     path = os.path.join(tmp, "checkpoint")
                     algo.save_to_path(path)
                     write_manifest(path)
                     tune.report(row, checkpoint=tune.Checkpoint.from_directory(path))
                 checkpointed = True
+                last_save = time.perf_counter()
             else:
                 tune.report(row)
     finally:
