@@ -87,5 +87,5 @@ if __name__ == "__main__":
     recs = load()
     print("\n".join(main_table(recs)))
     print()
-    shown = tuple(m for m in ("soak2-0088163", "warm-12000", "ol15-6000") if m in recs)
+    shown = tuple(m for m in ("soak2-0088163", "warm-12000", "ol15-12000") if m in recs)
     print("\n".join(lead_table(recs, shown)))
