@@ -34,19 +34,6 @@ import numpy as np
 
 from wmrmoe_ray.cli.common import UsageError
 
-# settings that shape the parameters: changing one needs --fresh
-SIZE_KEYS = (
-    "obs_dim",
-    "action_dim",
-    "deter",
-    "stoch_groups",
-    "stoch_classes",
-    "hidden",
-    "layers",
-    "head_hidden",
-    "head_layers",
-    "bins",
-)
 STATE_FILE = "algorithm_state.pkl"
 BATCH_COLUMNS = ("obs", "prev_action", "reward", "cost", "cont", "is_first")
 
@@ -84,23 +71,29 @@ def _marks(args: argparse.Namespace) -> list[int]:
     return marks
 
 
-def _world_model_config(base: Any, sets: Sequence[str], fresh: bool) -> tuple[Any, dict[str, Any]]:
+def _world_model_config(base: Any, sets: Sequence[str]) -> tuple[Any, dict[str, Any]]:
     from wmrmoe_ray.cli.common import parse_assignments
     from wmrmoe_ray.core.strict_config import ConfigError, from_mapping
     from wmrmoe_ray.core.world_model import WorldModelConfig
 
     changes = parse_assignments(sets, "--set", example="cost_weight=10")
-    sized = sorted(set(changes) & set(SIZE_KEYS))
-    if sized and not fresh:
-        raise UsageError(
-            f"--set {', '.join(sized)}: a size setting changes the parameters, so the checkpoint's "
-            "weights do not fit; add --fresh to train a new model of that size."
-        )
     try:
         cfg = from_mapping(WorldModelConfig, {**dataclasses.asdict(base), **changes}, prefix="world_model.")
     except ConfigError as exc:
         raise UsageError(f"--set: {exc}") from None
     return cfg, changes
+
+
+def _check_shapes(cfg: Any, weights: dict[str, Any], changes: dict[str, Any]) -> None:
+    """The checkpoint's weights must fit a model of ``cfg`` (a size setting changes them)."""
+    from wmrmoe_ray.core.world_model import RSSMWorldModel
+
+    shapes = {k: tuple(v.shape) for k, v in RSSMWorldModel(cfg).state_dict().items()}
+    if shapes != {k: tuple(v.shape) for k, v in weights.items()}:
+        raise UsageError(
+            f"--set {', '.join(sorted(changes))}: the checkpoint's weights do not fit a model of these "
+            "sizes; add --fresh to train a new model of that size on the replay."
+        )
 
 
 def _load_replay(ckpt: Path, trust: bool) -> dict[str, np.ndarray]:
@@ -147,7 +140,10 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
         agent, method, _, _ = _load_agent(str(ckpt))
     except ValueError as exc:
         raise UsageError(f"--policy: {exc}") from None
-    cfg, changes = _world_model_config(method.world_model, args.set, args.fresh)
+    cfg, changes = _world_model_config(method.world_model, args.set)
+    weights = None if args.fresh else agent.parts.world_model.state_dict()
+    if weights is not None:
+        _check_shapes(cfg, weights, changes)
     rows = _load_replay(ckpt, args.trust_checkpoint)
     if len(rows["obs"]) < cfg.seq_len:
         raise UsageError(f"--policy: the replay holds {len(rows['obs'])} rows, fewer than one window.")
@@ -157,7 +153,7 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
         "ckpt": ckpt,
         "cfg": cfg,
         "changes": changes,
-        "weights": None if args.fresh else agent.parts.world_model.state_dict(),
+        "weights": weights,
         "rows": rows,
         "training": method.training,
     }
