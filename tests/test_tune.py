@@ -250,3 +250,20 @@ def test_a_sweep_whose_trial_the_cluster_cannot_place_is_refused_before_any_tria
     with pytest.raises(Stop):
         args.func(args)
     assert asked["num_cpus"] == 3
+
+
+def test_an_unfinished_trial_is_not_evaluated_or_cached(tmp_path, capsys):
+    """A stopped sweep's running trial has only an early checkpoint: evaluating it would report
+    (and cache, for the resumed sweep) a result of a partly trained policy."""
+    from wmrmoe_ray.tune.sweep import evaluate_trials
+
+    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "seeds.yaml", smoke=True)
+    trial = {
+        "trial_id": "t0",
+        "cell": {},
+        "checkpoint": str(tmp_path / "no-such-checkpoint"),  # evaluating it would raise
+        "metrics": {"env_steps": spec.budget.stop_env_steps - 1},
+    }
+    assert evaluate_trials(spec, tmp_path, [trial], workers=1, progress=False) == []
+    assert not any((tmp_path / "eval").iterdir())
+    assert "stopped at" in capsys.readouterr().err

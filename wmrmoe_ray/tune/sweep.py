@@ -176,6 +176,14 @@ def evaluate_trials(
     for trial in trials:
         if trial.get("failed"):
             continue
+        steps = (trial.get("metrics") or {}).get("env_steps")
+        if steps is not None and steps < spec.budget.stop_env_steps:  # an interrupted sweep's trial
+            print(
+                f"trial {trial['trial_id']} stopped at {int(steps)} of {spec.budget.stop_env_steps} env "
+                "steps: not evaluated (--resume finishes it)",
+                file=sys.stderr,
+            )
+            continue
         file = cache / f"{trial['trial_id']}.parquet"
         if file.exists():
             records.extend(read_parquet_records(file))
