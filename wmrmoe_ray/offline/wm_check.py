@@ -321,26 +321,47 @@ def train_world_model(
 ) -> dict[str, Any]:
     """Adam on uniformly sampled ``(B, T)`` windows of the concatenated training episodes."""
     import torch
+
+    from wmrmoe_ray.core.world_model import BATCH_KEYS
+
+    cfg = wm.cfg
+    stream = {k: torch.as_tensor(np.concatenate([e[k] for e in episodes])) for k in BATCH_KEYS}
+    n = stream["obs"].shape[0]
+    t_len = min(cfg.seq_len, n)
+    g = torch.Generator().manual_seed(seed)
+    offsets = torch.arange(t_len)
+
+    def uniform_windows() -> dict[str, Any]:
+        starts = torch.randint(0, n - t_len + 1, (cfg.batch_size,), generator=g)
+        return {k: v[starts[:, None] + offsets] for k, v in stream.items()}
+
+    fit = fit_world_model(wm, uniform_windows, updates, time_budget, progress, "train world model")
+    return {**fit, "samples_seen": fit["updates"] * cfg.batch_size * t_len}
+
+
+def fit_world_model(
+    wm: Any,
+    next_batch: Any,
+    updates: int,
+    time_budget: float | None,
+    progress: bool,
+    desc: str,
+    after_update: Any = None,
+) -> dict[str, Any]:
+    """Adam at the model's learning rate on the ELBO of ``next_batch()``'s ``(B, T)`` batches, the
+    gradient clipped; the metrics averaged every 50 updates; ``after_update(done)`` after each."""
+    import torch
     from tqdm import tqdm
 
     cfg = wm.cfg
-    keys = ("obs", "prev_action", "reward", "cost", "cont", "is_first")
-    stream = {k: torch.as_tensor(np.concatenate([e[k] for e in episodes])) for k in keys}
-    n = stream["obs"].shape[0]
-    t_len = min(cfg.seq_len, n)
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.lr, eps=cfg.eps)
-    g = torch.Generator().manual_seed(seed)
-    offsets = torch.arange(t_len)
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
     done = 0
-    bar = tqdm(total=updates, desc="train world model", disable=not progress)
+    bar = tqdm(total=updates, desc=desc, disable=not progress)
     window: list[dict[str, float]] = []
     for step in range(updates):
-        starts = torch.randint(0, n - t_len + 1, (cfg.batch_size,), generator=g)
-        idx = starts[:, None] + offsets
-        batch = {k: v[idx] for k, v in stream.items()}
-        loss, metrics, _ = wm.loss(batch)
+        loss, metrics, _ = wm.loss(next_batch())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(wm.parameters(), cfg.grad_clip)
@@ -352,6 +373,8 @@ def train_world_model(
             history.append({"update": done, "elapsed_s": time.perf_counter() - t0, **mean})
             bar.set_postfix(loss=f"{mean['wm/loss']:.3f}", cost=f"{mean['wm/cost']:.3f}")
             window = []
+        if after_update is not None:
+            after_update(done)
         bar.update(1)
         if time_budget is not None and time.perf_counter() - t0 > time_budget:
             break
@@ -361,7 +384,6 @@ def train_world_model(
         "updates": done,
         "wall_s": wall,
         "updates_per_s": done / wall if wall > 0 else math.nan,
-        "samples_seen": done * cfg.batch_size * t_len,
         "history": history,
     }
 

@@ -25,7 +25,6 @@ import dataclasses
 import json
 import pickle
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,6 @@ import numpy as np
 from wmrmoe_ray.cli.common import UsageError
 
 STATE_FILE = "algorithm_state.pkl"
-BATCH_COLUMNS = ("obs", "prev_action", "reward", "cost", "cont", "is_first")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -160,9 +158,10 @@ def prepare(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _replay(rows: dict[str, np.ndarray], cfg: Any, seed: int) -> Any:
+    from wmrmoe_ray.core.world_model import BATCH_KEYS
     from wmrmoe_ray.rllib.replay import SequenceReplay
 
-    extra = {k: (v.shape[1:], v.dtype) for k, v in rows.items() if k not in BATCH_COLUMNS}
+    extra = {k: (v.shape[1:], v.dtype) for k, v in rows.items() if k not in BATCH_KEYS}
     n = len(rows["obs"])
     replay = SequenceReplay(n, cfg.obs_dim, cfg.action_dim, columns=extra, seed=seed)
     rows = dict(rows)
@@ -174,9 +173,9 @@ def _replay(rows: dict[str, np.ndarray], cfg: Any, seed: int) -> Any:
 
 def finetune(plan: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     import torch
-    from tqdm import tqdm
 
-    from wmrmoe_ray.core.world_model import RSSMWorldModel
+    from wmrmoe_ray.core.world_model import BATCH_KEYS, RSSMWorldModel
+    from wmrmoe_ray.offline.wm_check import fit_world_model
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -186,13 +185,11 @@ def finetune(plan: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
         wm.load_state_dict(plan["weights"])
     wm.train()
     replay = _replay(plan["rows"], cfg, args.seed)
-    opt = torch.optim.Adam(wm.parameters(), lr=cfg.lr, eps=cfg.eps)
     out = plan["out"]
     out.mkdir(parents=True, exist_ok=True)
-    history, window, saved = [], [], []
-    t0 = time.perf_counter()
-    bar = tqdm(total=args.updates, desc="fine-tune world model", disable=args.no_progress)
-    for step in range(1, args.updates + 1):
+    saved: list[str] = []
+
+    def learner_windows() -> dict[str, Any]:
         b = replay.sample(
             cfg.batch_size,
             cfg.seq_len,
@@ -201,25 +198,18 @@ def finetune(plan: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
             recent_fraction=tr.recent_replay_fraction,
             recent_steps=tr.recent_replay_steps,
         )
-        loss, metrics, _ = wm.loss({k: torch.as_tensor(b[k]) for k in BATCH_COLUMNS})
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(wm.parameters(), cfg.grad_clip)
-        opt.step()
-        window.append(metrics)
-        if step % 50 == 0 or step == args.updates:
-            mean = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
-            history.append({"update": step, "elapsed_s": time.perf_counter() - t0, **mean})
-            bar.set_postfix(loss=f"{mean['wm/loss']:.3f}", cost=f"{mean['wm/cost']:.3f}")
-            window = []
-        if step in plan["marks"]:
-            path = out / f"wm-{step}.pt"
+        return {k: torch.as_tensor(b[k]) for k in BATCH_KEYS}
+
+    def save_at_marks(done: int) -> None:
+        if done in plan["marks"]:
+            path = out / f"wm-{done}.pt"
             torch.save({"config": dataclasses.asdict(cfg), "state_dict": wm.state_dict()}, path)
             saved.append(path.name)
-        bar.update(1)
-    bar.close()
-    wall = time.perf_counter() - t0
-    return {"updates": args.updates, "wall_s": wall, "saved": saved, "history": history}
+
+    fit = fit_world_model(
+        wm, learner_windows, args.updates, None, not args.no_progress, "fine-tune world model", save_at_marks
+    )
+    return {"updates": fit["updates"], "wall_s": fit["wall_s"], "saved": saved, "history": fit["history"]}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
