@@ -166,9 +166,8 @@ class WMRMoETorchLearner(TorchLearner):
         self.metrics.log_dict(metrics, key=module_id, window=1)
         bad = [name for name, value in parts.items() if not bool(torch.isfinite(value.detach()))]
         self._skipped[module_id] = bool(bad)
-        self.metrics.log_value(
-            (module_id, "learner/skipped_updates"), float(bool(bad)), reduce="sum", clear_on_reduce=True
-        )
+        # "sum" stats are cleared at each reduce: the count of this iteration's skipped updates
+        self.metrics.log_value((module_id, "learner/skipped_updates"), float(bool(bad)), reduce="sum")
         if bad:
             self._check_nonfinite_run(module_id, bad)
             # skip the update: a loss with no path to any parameter leaves every gradient None, so

@@ -44,7 +44,7 @@ FIELDS: dict[str, tuple[str, str, str]] = {
     "actor_loss": ("float", "1", "RL expert's actor loss"),
     "critic_loss": ("float", "1", "RL expert's critic loss"),
     "router_loss": ("float", "1", "router distillation loss"),
-    "skipped_updates": ("int", "updates", "updates skipped for a non-finite loss, so far"),
+    "skipped_updates": ("int", "updates", "updates skipped for a non-finite loss in this iteration"),
     "runner_restarts": ("int", "restarts", "env runner processes restarted by Ray, so far"),
     "staged_episodes": ("int", "episodes", "unfinished episodes staged on the driver"),
     "replay_steps": ("int", "env steps", "env steps held by the replay buffer"),
