@@ -341,11 +341,11 @@ def test_overlap_sampling_keeps_every_runner_sampling(ray_local):
         assert all(g > 0 and g % 20 == 0 for g in gained), steps  # whole fragments, every iteration
         assert result["wmrmoe/learner_updates"] > 0
         assert 0.0 < result["wmrmoe/sampling_utilisation"] <= 1.0
-        # the runners' own clock: they sample through the driver's waits and its learning too, so
-        # theirs is the larger fraction (read 0.54 / 0.57 against the driver's 0.29 / 0.33 here,
-        # two runners and the learner on two cores)
-        util = result["wmrmoe/runner_utilisation"]
-        assert result["wmrmoe/sampling_utilisation"] < util <= 1.0 and util > 0.3, result
+        # the runners' own clock is a fraction too; which of the two is larger is a timing, not a
+        # property (idle it read 0.54 / 0.57 against the driver's 0.29 / 0.33, two runners and the
+        # learner on two cores; under a training run's load 0.780 against 0.789), so the pipelining
+        # is checked above by the requests in flight, not by comparing clocks
+        assert 0.0 < result["wmrmoe/runner_utilisation"] <= 1.0, result
         calls = algo.env_runner_group.foreach_env_runner(lambda r: r.module.act_calls, local_env_runner=False)
         assert len(calls) == 2 and min(calls) >= 20, calls  # both runners delivered fragments
     finally:
