@@ -47,6 +47,27 @@ def test_the_e_step_meets_its_cost_limit_when_it_can():
     assert float((held.weights * q_r).sum(1).mean()) < float((free.weights * q_r).sum(1).mean())
 
 
+def test_the_e_step_keeps_its_kl_bound_when_the_cost_limit_cannot_be_met():
+    """A tight or unreachable cost limit makes lam grow and eta stop at its box's edge, where the
+    dual's solution had left q outside the KL ball (103 of 300 such cases, up to 27 times the
+    bound); q is put back onto the ball with lam kept."""
+    over, lams = [], []
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        b, k, scale = int(rng.choice([8, 32, 64])), int(rng.choice([4, 8, 16])), 10 ** rng.uniform(-2, 3)
+        g = torch.Generator().manual_seed(seed)
+        q_r = scale * torch.randn(b, k, generator=g, dtype=torch.float64)
+        q_c = scale * torch.rand(b, k, generator=g, dtype=torch.float64)
+        limit = float(q_c.mean()) * rng.uniform(0.0, 1.2)  # below the old policy's, often unreachable
+        out = e_step(q_r, q_c, kl_bound=0.1, qc_limit=limit)
+        over.append(out.kl / 0.1)
+        lams.append(out.lam)
+        np.testing.assert_allclose(out.weights.sum(dim=1).numpy(), 1.0, rtol=1e-9)
+    assert max(over) <= 1.0 + 1e-6, max(over)
+    assert min(over) >= 0.99  # and the ball is used, not shrunk
+    assert max(lams) > 10.0  # the cost constraint was binding in some cases
+
+
 def test_decoupled_kls_are_the_gaussian_kls():
     mu_o, s_o = torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 0.5]])
     mu, s = torch.tensor([[0.5, 1.0]]), torch.tensor([[2.0, 0.5]])
