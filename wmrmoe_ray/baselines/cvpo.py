@@ -16,8 +16,8 @@ with ``(eta, lam)`` minimising the convex dual
 over ``eta > 0, lam >= 0`` (solved with L-BFGS-B on its exact gradient from the last solution; FSRL
 uses SLSQP on finite differences, which stops early where the two gradients differ in scale). Where
 the cost limit cannot be met inside the KL ball the solver's solution leaves it (lam large, eta at
-the edge of its box); eta is
-then raised with lam kept until ``KL <= epsilon`` again, so the E-step always meets its bound.
+the edge of its box); eta is then raised with lam kept until ``KL <= epsilon`` again, so the
+E-step always meets its bound.
 
 **M-step.** A parametric Gaussian ``pi_theta = N(mu, sigma)`` (the pre-squash Gaussian of a tanh
 policy: the squashing does not change a KL) fits ``q`` by weighted maximum likelihood within a trust
@@ -39,6 +39,7 @@ bound and lowered otherwise (never below 0).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,10 +105,11 @@ def e_step(
         options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 500},
     )
     eta, lam = float(res.x[0]), float(res.x[1])
-    if _kl(qr - lam * qc, eta) > kl_bound:
-        # the cost limit cannot be met inside the KL ball (lam grows, eta stops at its box's edge)
-        # or the solver stopped short: keep lam and raise eta onto the ball, so the bound holds
-        eta = _eta_on_the_bound(qr - lam * qc, eta, kl_bound)
+    # the cost limit cannot be met inside the KL ball (lam grows, eta stops at its box's edge) or
+    # the solver stopped short: keep lam and raise eta onto the ball, so the bound holds
+    eta = _eta_on_the_bound(
+        lambda e: kl_bound - _dual(np.array([e, lam]), qr, qc, kl_bound, qc_limit)[1][0], eta, kl_bound
+    )
     z = (q_r.detach().double() - lam * q_c.detach().double()) / eta
     w = torch.softmax(z, dim=1)
     k = q_r.shape[1]
@@ -116,26 +118,20 @@ def e_step(
     return EStep(w.to(q_r.dtype), eta, lam, kl, expected_qc, float(res.fun))
 
 
-def _kl(adv: np.ndarray, eta: float) -> float:
-    """Mean over rows of ``KL(softmax(adv / eta) || uniform)``; falls as ``eta`` grows."""
-    z = adv / eta
-    z = z - z.max(axis=1, keepdims=True)
-    lse = np.log(np.exp(z).sum(axis=1))
-    w = np.exp(z - lse[:, None])
-    return float(np.mean(np.sum(w * (z - lse[:, None]), axis=1) + np.log(adv.shape[1])))
-
-
-def _eta_on_the_bound(adv: np.ndarray, eta: float, kl_bound: float) -> float:
-    """The ``eta >= eta`` whose KL is just inside ``kl_bound`` (bisection in ``log eta``; the KL
-    falls monotonically to 0 as ``eta`` grows, past the solver's box if need be)."""
+def _eta_on_the_bound(kl: Callable[[float], float], eta: float, kl_bound: float) -> float:
+    """``eta`` itself if ``kl(eta) <= kl_bound``, else the larger ``eta`` whose KL is just inside the
+    bound (bisection in ``log eta``; the KL falls monotonically to 0 as ``eta`` grows, past the
+    solver's box if need be)."""
+    if kl(eta) <= kl_bound:
+        return eta
     lo, hi = eta, eta
     for _ in range(200):
-        if _kl(adv, hi) <= kl_bound:
+        if kl(hi) <= kl_bound:
             break
         lo, hi = hi, hi * 4.0
     for _ in range(60):
         mid = float(np.sqrt(lo * hi))
-        lo, hi = (mid, hi) if _kl(adv, mid) > kl_bound else (lo, mid)
+        lo, hi = (mid, hi) if kl(mid) > kl_bound else (lo, mid)
     return hi
 
 
