@@ -252,6 +252,11 @@ def test_speed_value_makes_a_reward_blind_planner_accelerate():
         (dict(mean_momentum=-0.1), "mean_momentum"),
         (dict(noise_correlation=1.0), "noise_correlation"),
         (dict(noise_correlation=-0.1), "noise_correlation"),
+        (dict(rescore_samples=-1), "rescore_samples"),
+        (dict(rescore_samples=4, rescore_cost="median"), "rescore_cost"),
+        (dict(rescore_samples=4, plain_cem=True), "rescore_samples"),
+        (dict(rescore_samples=4, imagine_sample=False), "imagine_sample"),
+        (dict(rescore_samples=4, execute="top_component"), "best_plan"),
     ],
 )
 def test_return_term_settings_are_validated(bad, match):
@@ -269,6 +274,37 @@ def test_partly_feasible_elites_are_feasible():
     assert bool(res.trace.plan_feasible.all())
     assert float(res.action[0, 1]) <= 0.0
     assert float(res.trace.elite_first_actions[..., 1].max()) <= 0.0
+
+
+def _expected_threshold_cost(seq, noise, threshold=1.0):
+    """Exact E[sum_k 1(p_k > threshold)] of a plan in PointDynamics(noise) started at 0 (x only)."""
+    p = torch.cumsum(seq[:, 0], 0)
+    std = noise * torch.arange(1, p.numel() + 1, dtype=torch.float32).sqrt()
+    return float((0.5 * torch.erfc((threshold - p) / std / math.sqrt(2))).sum())
+
+
+@pytest.mark.parametrize("rescore_cost, limit", [("mean", 0.75), ("max", 0.5)])
+def test_rescored_choice_is_not_fooled_by_one_lucky_sample(rescore_cost, limit):
+    # reward: progress in x; cost 1 per step beyond x = 1; the model is stochastic (noise 0.3 per
+    # step). Picked on one sample each, the best "feasible" plan is one whose sample happened to stay
+    # below x = 1: its true expected cost is about twice the budget. Re-scored on 16 fresh samples,
+    # the chosen plan's true cost falls to about the budget (mean) or under it (max).
+    noise, budget = 0.3, 0.5
+    dyn = PointDynamics(lambda p, a: p[..., 0], cost_fn=lambda p, a: (p[..., 0] > 1.0).float(), noise=noise)
+
+    def true_cost(**kw):
+        cfg = _cfg(cost_budget=budget, **kw)
+        plans = [_plan(dyn, cfg, seed=seed).trace for seed in range(10)]
+        return sum(_expected_threshold_cost(t.plan[0], noise) for t in plans) / 10, plans
+
+    one_sample, _ = true_cost()
+    rescored, traces = true_cost(rescore_samples=16, rescore_cost=rescore_cost)
+    assert one_sample > 0.8, one_sample  # the optimizer's curse the re-scoring is for
+    assert rescored < limit, (rescored, one_sample)
+    # the re-scored cost is the one reported; with the mean, most choices are feasible by it (the max
+    # over 16 samples often leaves only the lowest-cost fallback)
+    if rescore_cost == "mean":
+        assert sum(float(t.plan_cost) <= budget for t in traces) >= 8, [float(t.plan_cost) for t in traces]
 
 
 def test_return_and_cost_are_truncated_by_the_predicted_continuation():

@@ -127,6 +127,7 @@ def test_packed_step_equals_img_step_and_predict():
             2,
         ),
         ("debug", {}, 3),
+        ("debug", {"planner": {"rescore_samples": 4, "rescore_cost": "max"}}, 2),  # the re-scored choice
         ("debug", {"world_model": {"head_layers": 0}, "planner": {"imagine_sample": False}}, 2),
         ("debug", {"world_model": {"head_layers": 2, "unimix": 0.0}, "expert": {"horizon": 3}}, 2),
         ("cpu", dict(SMALL, planner={**SMALL["planner"], "terminal_value": True}), 2),

@@ -116,6 +116,12 @@ class PlannerConfig:
     memory_weight_floor: float = 0.05  # memory expert: mixing weights pulled toward uniform by this
     rule_imagined: Literal["decoded", "hold"] = "decoded"  # rule expert after step 0 (experts.py)
     imagine_sample: bool = True  # sample latents in imagination (False: their mode), if supported
+    # the final choice re-rolls the last elites and the GMM's means this many times more (fresh
+    # latent samples, open loop on the actions they took) and judges them by the mean return and
+    # the mean (or max) cost over those samples, not by the one sample that made them elites
+    # (0: off, the paper's choice; docs/PLANNER.md "Re-scored choice")
+    rescore_samples: int = 0
+    rescore_cost: Literal["mean", "max"] = "mean"
     elite_carry: bool = True  # previous iteration's elites compete again
     execute: Literal["best_plan", "top_component"] = "best_plan"  # GMM-CCEM's executed action
     terminal_value: bool = False  # add gamma^H (v_r - lambda v_c) at the horizon (needs critic=)
@@ -191,6 +197,7 @@ class PlannerConfig:
                 f"planner.comfort_action_weights={self.comfort_action_weights!r}: give two weights "
                 ">= 0 (w_a, w_s), e.g. [0.2, 1.0] (the env's reward.w_a, reward.w_s)."
             )
+        self._validate_rescore()
         if self.kernel not in ("fused", "compiled", "reference"):
             raise ConfigError(
                 f"planner.kernel={self.kernel!r}; choose 'fused' (default), 'compiled' or 'reference'."
@@ -199,6 +206,18 @@ class PlannerConfig:
             raise ConfigError(
                 "planner: every expert is disabled (use_rl_expert, use_memory_expert, use_rule_expert); "
                 "enable at least one."
+            )
+
+    def _validate_rescore(self) -> None:
+        check_range("planner.rescore_samples", self.rescore_samples, 0, 1024)
+        if self.rescore_cost not in ("mean", "max"):
+            raise ConfigError(f"planner.rescore_cost={self.rescore_cost!r}; choose 'mean' or 'max'.")
+        needs = not self.plain_cem and self.execute == "best_plan" and self.imagine_sample
+        if self.rescore_samples and not needs:
+            raise ConfigError(
+                f"planner.rescore_samples={self.rescore_samples} re-scores the best-plan choice with fresh "
+                "latent samples; it needs execute='best_plan', plain_cem=false and imagine_sample=true "
+                "(set rescore_samples=0 otherwise)."
             )
 
     @property
@@ -703,6 +722,19 @@ def _final_means(gmm: GMM, mem_gmm: GMM, memory: PlannerMemory | None, cfg: Plan
     return gmm
 
 
+def _rescore(
+    roll: _Roll, x: torch.Tensor, cfg: PlannerConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The candidates ``x`` (B, K, H*A) rolled out ``rescore_samples`` times each (open loop, fresh
+    latent samples from the decision's generator): ``x``, the mean return (B, K) and the mean or max
+    cost (B, K) over the samples. One rollout call for all B x S x K sequences."""
+    B, K, _ = x.shape
+    S, H, A = cfg.rescore_samples, cfg.horizon, cfg.action_dim
+    _, r, c = roll(x[:, None].expand(B, S, K, H * A).reshape(B, S * K, H, A))
+    r, c = r.reshape(B, S, K), c.reshape(B, S, K)
+    return x, r.mean(1), (c.amax(1) if cfg.rescore_cost == "max" else c.mean(1))
+
+
 def _choose(
     cand_r: torch.Tensor, cand_c: torch.Tensor, n_pool: int, gmm: GMM, cfg: PlannerConfig
 ) -> torch.Tensor:
@@ -791,11 +823,15 @@ def plan(
     assert gmm is not None
     gmm = _final_means(gmm, mem_gmm, memory, cfg)
     mean_x = gmm.means.clamp(-1.0, 1.0)  # (B, M, D)
-    _, mean_r, mean_c = roll(mean_x.reshape(B, M, H, A))
-    cand_r, cand_c = torch.cat([pool.r, mean_r], 1), torch.cat([pool.c, mean_c], 1)
-    chosen = _choose(cand_r, cand_c, pool.x.shape[1], gmm, cfg)
+    if cfg.rescore_samples:  # the choice among the final elites and means, judged on fresh samples
+        cand_x, cand_r, cand_c = _rescore(roll, torch.cat([elites.x, mean_x], 1), cfg)
+    else:
+        _, mean_r, mean_c = roll(mean_x.reshape(B, M, H, A))
+        cand_x = torch.cat([pool.x, mean_x], 1)
+        cand_r, cand_c = torch.cat([pool.r, mean_r], 1), torch.cat([pool.c, mean_c], 1)
+    chosen = _choose(cand_r, cand_c, cand_x.shape[1] - M, gmm, cfg)
     rows = torch.arange(B, device=dev)
-    plan_seq = torch.cat([pool.x, mean_x], 1)[rows, chosen].reshape(B, H, A)
+    plan_seq = cand_x[rows, chosen].reshape(B, H, A)
     plan_r, plan_c = cand_r[rows, chosen], cand_c[rows, chosen]
     uncertainty = entropy_kl(gmm)
     j_first = first_ret - lagrange_lambda * first_cost
