@@ -38,3 +38,47 @@ def test_a_missing_checkpoint_is_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--policy", str(tmp_path)])
     assert "no wmrmoe_policy.pt" in capsys.readouterr().err
+
+
+def test_plan_truth_leaves_the_episodes_alone_and_prices_the_plan_on_the_true_env(checkpoint):
+    a = audit(str(checkpoint), "high", episodes=2, seed_bank=0)
+    b = audit(str(checkpoint), "high", episodes=2, seed_bank=0, plan_truth=True)
+    for g, s in a["groups"].items():  # the copies' steps do not touch the evaluated env
+        assert {k: b["groups"][g][k] for k in s} == s
+    assert b["all"]["plan_true_cost"] >= 0.0 and np.isfinite(b["all"]["plan_cost_bias"])
+    assert "open loop on a copy" in render(b)
+
+
+def test_plan_truth_equals_the_plan_played_on_a_deep_copy(checkpoint):
+    import copy
+
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
+    from wmrmoe_ray.offline.crash_audit import _PlanTruth
+
+    policy = CheckpointPolicy(str(checkpoint), CMDPConfig(), {})
+    env = HighwayCMDPEnv(CMDPConfig.from_dict({**policy.env_config, "density": "high"}))
+    gamma_c = policy.cfg.planner.gamma_c
+    truth = _PlanTruth(policy, env, gamma_c)
+    obs, info = env.reset(seed=3)
+    truth.reset(seed=3, info=info)
+    for _ in range(4):
+        ref_env = copy.deepcopy(env)
+        action = truth.act(obs)
+        expected = 0.0
+        for h, step_action in enumerate(policy.agent.last_plan["trace"].plan[0].double().numpy()):
+            _, _, terminated, truncated, step_info = ref_env.step(step_action)
+            expected += gamma_c**h * step_info["cost"]
+            if terminated or truncated:
+                break
+        assert truth.true_cost == pytest.approx(expected, rel=1e-9, abs=1e-12)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+
+
+def test_a_bad_policy_option_is_a_usage_error(checkpoint, capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", str(checkpoint), "--policy-option", "planner.no_such_key=1"])
+    assert "no_such_key" in capsys.readouterr().err

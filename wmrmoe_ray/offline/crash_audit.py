@@ -13,7 +13,15 @@ realised H-step cost, the share of steps whose plan was judged feasible, the mea
 weights and the share of steps where the rule safety layer's shield acted (``safety.layer =
 "rule"``; 0 without the layer). A world model that sees collisions coming predicts a high cost on
 pre-crash steps; a planner that crashes on plans it judged feasible is misled by the model, not by
-the constraint. No Ray; one process.
+the constraint.
+
+``--plan-truth`` adds what the executed plan would truly cost: at every decision the env is copied
+(:func:`~wmrmoe_ray.eval.oracle.copy_sim_state`) and the whole H-step plan is played open loop on
+the copy, its ``gamma_c``-discounted cost summed (``plan_true_cost``). Against ``plan_cost`` that
+separates the model's bias on the chosen plan (the optimizer's curse included: the plan was picked
+*because* its imagined cost was low) from what the later re-planning changes, and gives the share of
+plans judged feasible that truly exceed ``d_H``. ``--policy-option planner.<key>=VALUE`` audits the
+checkpoint with other planner settings (e.g. ``planner.rescore_samples=16``). No Ray; one process.
 """
 
 from __future__ import annotations
@@ -28,18 +36,68 @@ import numpy as np
 import torch
 
 
-def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict[str, Any]:
+class _PlanTruth:
+    """Wraps a checkpoint policy: after each ``act`` the executed plan's true H-step cost.
+
+    The env is at the decision's state while the policy acts (the harness steps it after), so the
+    plan is played on a copy of it taken there; the copy keeps its own generator."""
+
+    def __init__(self, policy: Any, env: Any, gamma_c: float) -> None:
+        self.policy, self.env, self.gamma_c = policy, env, gamma_c
+        self.scratch: Any = None
+        self.true_cost = float("nan")
+        policy.agent.keep_plan = True
+
+    @property
+    def last_trace(self) -> dict[str, torch.Tensor]:
+        return self.policy.last_trace
+
+    def episode_stats(self) -> dict[str, float]:
+        return self.policy.episode_stats()
+
+    def reset(self, *, seed: int, info: dict[str, Any]) -> None:
+        from wmrmoe_ray.eval.oracle import new_copy
+
+        self.policy.reset(seed=seed, info=info)
+        self.scratch = new_copy(self.env, np.random.default_rng(seed))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        from wmrmoe_ray.eval.oracle import copy_sim_state
+
+        action = self.policy.act(obs)
+        plan = self.policy.agent.last_plan["trace"].plan[0].detach().to(torch.float64).numpy()
+        copy_sim_state(self.env, self.scratch)
+        total = 0.0
+        for h, a in enumerate(plan):
+            _, _, terminated, truncated, info = self.scratch.step(a)
+            total += self.gamma_c**h * float(info["cost"])
+            if terminated or truncated:
+                break
+        self.true_cost = total
+        return action
+
+
+def audit(
+    policy_path: str,
+    density: str,
+    episodes: int,
+    seed_bank: int,
+    options: dict[str, Any] | None = None,
+    plan_truth: bool = False,
+) -> dict[str, Any]:
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
     from wmrmoe_ray.eval.episode import run_episode
     from wmrmoe_ray.eval.seeds import eval_seeds
 
-    policy = CheckpointPolicy(policy_path, CMDPConfig(), {})  # the policy does not read env_cfg
+    policy = CheckpointPolicy(policy_path, CMDPConfig(), dict(options or {}))  # env_cfg is not read
     env_cfg = CMDPConfig.from_dict({**policy.env_config, "density": density})
     cfg, lam = policy.cfg, policy.lagrange_lambda
     env = HighwayCMDPEnv(env_cfg)
     H, gamma_c, d_h = cfg.planner.horizon, cfg.planner.gamma_c, cfg.planner.cost_budget
+    truth = _PlanTruth(policy, env, gamma_c) if plan_truth else None
+    actor = truth if truth is not None else policy
     steps: list[dict[str, Any]] = []
     episodes_out = []
     for seed in eval_seeds(episodes, seed_bank):
@@ -58,10 +116,11 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
                     "w": [float(x) for x in trace["router_weights"][0]],
                     "cost": float(info["cost"]),
                     "crashed": bool(info["crashed"]),
+                    "plan_true_cost": truth.true_cost if truth is not None else float("nan"),
                 }
             )
 
-        crashed = bool(run_episode(env, policy, seed, on_step)["crashed"])
+        crashed = bool(run_episode(env, actor, seed, on_step)["crashed"])
         costs = np.array([s["cost"] for s in ep])
         T = len(ep)
         crash_t = next((t for t, s in enumerate(ep) if s["crashed"]), None)
@@ -85,6 +144,8 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
             "shielded": float(np.mean([s["shielded"] for s in sel])),
             "w_rl_memory_rule": [float(x) for x in np.mean([s["w"] for s in sel], axis=0)],
         }
+        if truth is not None:
+            groups[g].update(_truth_stats(sel, d_h))
     return {
         "policy": policy_path,
         "density": density,
@@ -94,8 +155,26 @@ def audit(policy_path: str, density: str, episodes: int, seed_bank: int) -> dict
         "gamma_c": gamma_c,
         "cost_budget": d_h,
         "lagrange_lambda": lam,
+        "options": dict(options or {}),
+        "plan_truth": plan_truth,
+        "all": _truth_stats(steps, d_h) if truth is not None else {},
         "groups": groups,
         "per_episode": episodes_out,
+    }
+
+
+def _truth_stats(sel: list[dict[str, Any]], d_h: float) -> dict[str, float]:
+    """The executed plans' predicted against true H-step cost over the steps ``sel``."""
+    pred = np.array([s["plan_cost"] for s in sel])
+    true = np.array([s["plan_true_cost"] for s in sel])
+    judged = pred <= d_h
+    return {
+        "plan_true_cost": float(true.mean()),
+        "plan_cost_bias": float((pred - true).mean()),  # < 0: the model is optimistic on its choice
+        "truly_feasible": float((true <= d_h).mean()),
+        # of the plans the constraint judged feasible, the share that truly exceed d_H
+        "judged_feasible_truly_not": float((true[judged] > d_h).mean()) if judged.any() else float("nan"),
+        "pred_true_corr": float(np.corrcoef(pred, true)[0, 1]) if min(true.std(), pred.std()) > 0 else np.nan,
     }
 
 
@@ -114,6 +193,20 @@ def render(r: dict[str, Any]) -> str:
             f"{100 * s['plan_judged_feasible']:.0f} % | {100 * s['candidates_feasible']:.0f} % | "
             f"{100 * s['shielded']:.0f} % | {w} |"
         )
+    if r.get("plan_truth"):
+        lines += [
+            "",
+            "The executed plan played open loop on a copy of the env (its true H-step cost):",
+            "| steps | predicted | true | predicted - true | truly feasible | judged feasible, truly not | "
+            "corr(predicted, true) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for g, s in [*r["groups"].items(), ("all", r["all"])]:
+            lines.append(
+                f"| {g} | {s.get('predicted_cost', float('nan')):.2f} | {s['plan_true_cost']:.2f} | "
+                f"{s['plan_cost_bias']:+.2f} | {100 * s['truly_feasible']:.0f} % | "
+                f"{100 * s['judged_feasible_truly_not']:.0f} % | {s['pred_true_corr']:.2f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -121,14 +214,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
 
     p = audit_parser("python -m wmrmoe_ray.offline.crash_audit", __doc__ or "", 20, 0)
+    p.add_argument(
+        "--plan-truth", action="store_true", help="also play each executed plan open loop on an env copy"
+    )
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="checkpoint option, repeatable (e.g. planner.rescore_samples=16), as in `wmrmoe eval`",
+    )
     a = p.parse_args(argv)
     check_audit_args(p, a)
+    a.options = _options(p, a.policy, a.policy_option)
     torch.set_num_threads(1)
-    r = audit(a.policy, a.density, a.episodes, a.seed_bank)
+    r = audit(a.policy, a.density, a.episodes, a.seed_bank, a.options, a.plan_truth)
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1))
     print(render(r), end="")
     return 0
+
+
+def _options(p: Any, policy: str, items: list[str] | None) -> dict[str, Any]:
+    """``--policy-option`` as the checkpoint policy's options; a bad one is a usage error, before
+    any episode runs."""
+    from wmrmoe_ray.cli.common import UsageError, parse_assignments
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
+
+    try:
+        options = parse_assignments(items, "--policy-option", "planner.rescore_samples=16")
+        if options:
+            CheckpointPolicy(policy, CMDPConfig(), dict(options))  # validates the keys and values
+    except (UsageError, ValueError, TypeError) as exc:
+        p.error(str(exc))
+    return options
 
 
 if __name__ == "__main__":
