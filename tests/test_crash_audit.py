@@ -46,6 +46,9 @@ def test_plan_truth_leaves_the_episodes_alone_and_prices_the_plan_on_the_true_en
     for g, s in a["groups"].items():  # the copies' steps do not touch the evaluated env
         assert {k: b["groups"][g][k] for k in s} == s
     assert b["all"]["plan_true_cost"] >= 0.0 and np.isfinite(b["all"]["plan_cost_bias"])
+    steps = sum(g["steps"] for g in a["groups"].values())
+    pooled = sum(g["steps"] * g["predicted_cost"] for g in a["groups"].values()) / steps
+    assert b["all"]["predicted_cost"] == pytest.approx(pooled)
     assert "open loop on a copy" in render(b)
 
 

@@ -169,6 +169,7 @@ def _truth_stats(sel: list[dict[str, Any]], d_h: float) -> dict[str, float]:
     true = np.array([s["plan_true_cost"] for s in sel])
     judged = pred <= d_h
     return {
+        "predicted_cost": float(pred.mean()),
         "plan_true_cost": float(true.mean()),
         "plan_cost_bias": float((pred - true).mean()),  # < 0: the model is optimistic on its choice
         "truly_feasible": float((true <= d_h).mean()),
@@ -203,7 +204,7 @@ def render(r: dict[str, Any]) -> str:
         ]
         for g, s in [*r["groups"].items(), ("all", r["all"])]:
             lines.append(
-                f"| {g} | {s.get('predicted_cost', float('nan')):.2f} | {s['plan_true_cost']:.2f} | "
+                f"| {g} | {s['predicted_cost']:.2f} | {s['plan_true_cost']:.2f} | "
                 f"{s['plan_cost_bias']:+.2f} | {100 * s['truly_feasible']:.0f} % | "
                 f"{100 * s['judged_feasible_truly_not']:.0f} % | {s['pred_true_corr']:.2f} |"
             )
