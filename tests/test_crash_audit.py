@@ -49,7 +49,8 @@ def test_plan_truth_leaves_the_episodes_alone_and_prices_the_plan_on_the_true_en
     steps = sum(g["steps"] for g in a["groups"].values())
     pooled = sum(g["steps"] * g["predicted_cost"] for g in a["groups"].values()) / steps
     assert b["all"]["predicted_cost"] == pytest.approx(pooled)
-    assert "open loop on a copy" in render(b)
+    assert "open loop on a copy" in render(b) and "Exploitation or a blind model?" in render(b)
+    assert 0.0 <= b["all"]["some_mean_truly_feasible"] <= 1.0 and b["all"]["means_true_cost"] >= 0.0
 
 
 def test_plan_truth_equals_the_plan_played_on_a_deep_copy(checkpoint):
@@ -66,16 +67,25 @@ def test_plan_truth_equals_the_plan_played_on_a_deep_copy(checkpoint):
     truth = _PlanTruth(policy, env, gamma_c)
     obs, info = env.reset(seed=3)
     truth.reset(seed=3, info=info)
-    for _ in range(4):
-        ref_env = copy.deepcopy(env)
-        action = truth.act(obs)
-        expected = 0.0
-        for h, step_action in enumerate(policy.agent.last_plan["trace"].plan[0].double().numpy()):
+
+    def played(ref_env, seq):
+        total = 0.0
+        for h, step_action in enumerate(seq):
             _, _, terminated, truncated, step_info = ref_env.step(step_action)
-            expected += gamma_c**h * step_info["cost"]
+            total += gamma_c**h * step_info["cost"]
             if terminated or truncated:
                 break
-        assert truth.true_cost == pytest.approx(expected, rel=1e-9, abs=1e-12)
+        return total
+
+    for _ in range(4):
+        before = copy.deepcopy(env)
+        action = truth.act(obs)
+        trace = policy.agent.last_plan["trace"]
+        seqs = [trace.plan[0], *trace.gmm_means[0]]
+        expected = [played(copy.deepcopy(before), x.float().double().numpy()) for x in seqs]
+        assert truth.true_cost == pytest.approx(expected[0], rel=1e-9, abs=1e-12)
+        assert truth.alt_true == pytest.approx(expected, rel=1e-9, abs=1e-12)
+        assert truth.alt_pred.shape == (len(seqs),) and (truth.alt_pred >= 0.0).all()
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break

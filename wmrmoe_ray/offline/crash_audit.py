@@ -40,12 +40,18 @@ class _PlanTruth:
     """Wraps a checkpoint policy: after each ``act`` the executed plan's true H-step cost.
 
     The env is at the decision's state while the policy acts (the harness steps it after), so the
-    plan is played on a copy of it taken there; the copy keeps its own generator."""
+    plan is played on a copy of it taken there; the copy keeps its own generator. Beside the plan,
+    the same for the final GMM's M means (the planner's own alternatives): their true cost, and
+    the model's one-sample predicted cost of the plan and of each mean, rolled out afresh from the
+    decision's posterior (a generator of the audit's, so the policy's draws are unchanged)."""
 
     def __init__(self, policy: Any, env: Any, gamma_c: float) -> None:
         self.policy, self.env, self.gamma_c = policy, env, gamma_c
         self.scratch: Any = None
         self.true_cost = float("nan")
+        self.alt_true = np.zeros(0)  # (1 + M,): the plan, then the GMM means
+        self.alt_pred = np.zeros(0)
+        self.gen = torch.Generator()
         policy.agent.keep_plan = True
 
     @property
@@ -60,20 +66,50 @@ class _PlanTruth:
 
         self.policy.reset(seed=seed, info=info)
         self.scratch = new_copy(self.env, np.random.default_rng(seed))
+        self.gen.manual_seed(7_919 + int(seed))
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def _play(self, seq: np.ndarray) -> float:
         from wmrmoe_ray.eval.oracle import copy_sim_state
 
-        action = self.policy.act(obs)
-        plan = self.policy.agent.last_plan["trace"].plan[0].detach().to(torch.float64).numpy()
         copy_sim_state(self.env, self.scratch)
         total = 0.0
-        for h, a in enumerate(plan):
+        for h, a in enumerate(seq):
             _, _, terminated, truncated, info = self.scratch.step(a)
             total += self.gamma_c**h * float(info["cost"])
             if terminated or truncated:
                 break
-        self.true_cost = total
+        return total
+
+    def _predict(self, seqs: torch.Tensor) -> np.ndarray:
+        """The model's one-sample H-step cost of open-loop sequences (K, H, A) from the decision."""
+        from wmrmoe_ray.core.planner import _rollout
+
+        kept = self.policy.agent.last_plan
+        _, _, cost = _rollout(
+            self.policy.agent.parts.world_model,
+            kept["post"],
+            seqs[None],
+            None,
+            cfg=self.policy.cfg.planner,
+            generator=self.gen,
+            obs=kept["obs"],
+            actor=None,
+            rule=None,
+            rule_noise=None,
+            critic=None,
+            lagrange_lambda=kept["lagrange_lambda"],
+            prev_action=kept["prev_action"],
+        )
+        return cost[0].double().numpy()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        action = self.policy.act(obs)
+        trace = self.policy.agent.last_plan["trace"]
+        seqs = torch.cat([trace.plan[:1], trace.gmm_means[0]], 0).float()  # (1 + M, H, A)
+        self.alt_true = np.array([self._play(x) for x in seqs.double().numpy()])
+        self.alt_pred = self._predict(seqs)
+        self.true_cost = float(self.alt_true[0])
         return action
 
 
@@ -117,6 +153,8 @@ def audit(
                     "cost": float(info["cost"]),
                     "crashed": bool(info["crashed"]),
                     "plan_true_cost": truth.true_cost if truth is not None else float("nan"),
+                    "alt_true": truth.alt_true if truth is not None else None,
+                    "alt_pred": truth.alt_pred if truth is not None else None,
                 }
             )
 
@@ -176,6 +214,21 @@ def _truth_stats(sel: list[dict[str, Any]], d_h: float) -> dict[str, float]:
         # of the plans the constraint judged feasible, the share that truly exceed d_H
         "judged_feasible_truly_not": float((true[judged] > d_h).mean()) if judged.any() else float("nan"),
         "pred_true_corr": float(np.corrcoef(pred, true)[0, 1]) if min(true.std(), pred.std()) > 0 else np.nan,
+        **_alternative_stats(sel, d_h),
+    }
+
+
+def _alternative_stats(sel: list[dict[str, Any]], d_h: float) -> dict[str, float]:
+    """Exploitation or a blind model? The plan's bias re-predicted afresh, against the bias on the
+    GMM's means (the planner's own alternatives, not chosen for a low imagined cost), and how often
+    one of those means was truly feasible."""
+    true = np.stack([s["alt_true"] for s in sel])  # (T, 1 + M)
+    pred = np.stack([s["alt_pred"] for s in sel])
+    return {
+        "plan_fresh_bias": float((pred[:, 0] - true[:, 0]).mean()),
+        "means_true_cost": float(true[:, 1:].mean()),
+        "means_bias": float((pred[:, 1:] - true[:, 1:]).mean()),
+        "some_mean_truly_feasible": float((true[:, 1:].min(1) <= d_h).mean()),
     }
 
 
@@ -207,6 +260,19 @@ def render(r: dict[str, Any]) -> str:
                 f"| {g} | {s['predicted_cost']:.2f} | {s['plan_true_cost']:.2f} | "
                 f"{s['plan_cost_bias']:+.2f} | {100 * s['truly_feasible']:.0f} % | "
                 f"{100 * s['judged_feasible_truly_not']:.0f} % | {s['pred_true_corr']:.2f} |"
+            )
+        lines += [
+            "",
+            "Exploitation or a blind model? One fresh model sample of the plan and of the final GMM's means, "
+            "against their true cost:",
+            "| steps | plan: predicted - true (fresh) | means: true cost | means: predicted - true | "
+            "some mean truly feasible |",
+            "|---|---|---|---|---|",
+        ]
+        for g, s in [*r["groups"].items(), ("all", r["all"])]:
+            lines.append(
+                f"| {g} | {s['plan_fresh_bias']:+.2f} | {s['means_true_cost']:.2f} | "
+                f"{s['means_bias']:+.2f} | {100 * s['some_mean_truly_feasible']:.0f} % |"
             )
     return "\n".join(lines) + "\n"
 
