@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 
 def audit_parser(prog: str, doc: str, episodes: int, seed_bank: int) -> argparse.ArgumentParser:
@@ -27,3 +28,29 @@ def check_audit_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
             f"--policy {a.policy}: no wmrmoe_policy.pt there or in its checkpoint/; "
             "give a `wmrmoe train --out` directory."
         )
+
+
+def add_policy_option(p: argparse.ArgumentParser, example: str) -> None:
+    """A repeatable ``--policy-option SECTION.KEY=VALUE``, as ``wmrmoe eval`` takes."""
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help=f"override a setting of the checkpoint's method config, as `wmrmoe eval` does (e.g. {example})",
+    )
+
+
+def policy_options(p: argparse.ArgumentParser, a: argparse.Namespace, example: str) -> dict[str, Any]:
+    """``--policy-option`` as the checkpoint policy's options, validated by building the policy
+    once: a malformed, unknown or out-of-range one is a usage error (exit 2) before any episode."""
+    from wmrmoe_ray.cli.common import UsageError, parse_assignments
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
+
+    try:
+        options = parse_assignments(a.policy_option, "--policy-option", example)
+        if options:
+            CheckpointPolicy(a.policy, CMDPConfig(), dict(options))
+    except (UsageError, ValueError, TypeError) as exc:  # ConfigError is a ValueError
+        p.error(str(exc))
+    return options

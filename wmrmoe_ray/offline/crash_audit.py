@@ -278,43 +278,27 @@ def render(r: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
+    from wmrmoe_ray.offline._audit_cli import (
+        add_policy_option,
+        audit_parser,
+        check_audit_args,
+        policy_options,
+    )
 
     p = audit_parser("python -m wmrmoe_ray.offline.crash_audit", __doc__ or "", 20, 0)
     p.add_argument(
         "--plan-truth", action="store_true", help="also play each executed plan open loop on an env copy"
     )
-    p.add_argument(
-        "--policy-option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="checkpoint option, repeatable (e.g. planner.rescore_samples=16), as in `wmrmoe eval`",
-    )
+    add_policy_option(p, "planner.rescore_samples=16")
     a = p.parse_args(argv)
     check_audit_args(p, a)
-    a.options = _options(p, a.policy, a.policy_option)
+    a.options = policy_options(p, a, "planner.rescore_samples=16")
     torch.set_num_threads(1)
     r = audit(a.policy, a.density, a.episodes, a.seed_bank, a.options, a.plan_truth)
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1))
     print(render(r), end="")
     return 0
-
-
-def _options(p: Any, policy: str, items: list[str] | None) -> dict[str, Any]:
-    """``--policy-option`` as the checkpoint policy's options; a bad one is a usage error, before
-    any episode runs."""
-    from wmrmoe_ray.cli.common import UsageError, parse_assignments
-    from wmrmoe_ray.envs.config import CMDPConfig
-    from wmrmoe_ray.eval.checkpoint_policy import CheckpointPolicy
-
-    try:
-        options = parse_assignments(items, "--policy-option", "planner.rescore_samples=16")
-        if options:
-            CheckpointPolicy(policy, CMDPConfig(), dict(options))  # validates the keys and values
-    except (UsageError, ValueError, TypeError) as exc:
-        p.error(str(exc))
-    return options
 
 
 if __name__ == "__main__":

@@ -158,28 +158,24 @@ def render(r: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from wmrmoe_ray.cli.common import UsageError, parse_assignments
-    from wmrmoe_ray.offline._audit_cli import audit_parser, check_audit_args
+    from wmrmoe_ray.offline._audit_cli import (
+        add_policy_option,
+        audit_parser,
+        check_audit_args,
+        policy_options,
+    )
 
     p = audit_parser("python -m wmrmoe_ray.offline.shield_audit", __doc__ or "", 16, 1)
-    p.add_argument(
-        "--policy-option",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a setting of the checkpoint's method config, as `wmrmoe eval` does",
-    )
+    add_policy_option(p, "safety.layer=rule")
     a = p.parse_args(argv)
     check_audit_args(p, a)
-    try:
-        options = parse_assignments(a.policy_option, "--policy-option", "safety.layer=rule")
-    except UsageError as exc:
-        p.error(str(exc))
+    options = policy_options(p, a, "safety.layer=rule")
     torch.set_num_threads(1)
     from wmrmoe_ray.core.strict_config import ConfigError
 
     try:
         r = audit(a.policy, a.density, a.episodes, a.seed_bank, options)
-    except ConfigError as exc:  # an unknown or out-of-range --policy-option, a bad --density
+    except ConfigError as exc:  # a bad --density
         p.error(str(exc))
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1))
