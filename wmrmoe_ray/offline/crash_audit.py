@@ -48,8 +48,7 @@ class _PlanTruth:
     def __init__(self, policy: Any, env: Any, gamma_c: float) -> None:
         self.policy, self.env, self.gamma_c = policy, env, gamma_c
         self.scratch: Any = None
-        self.true_cost = float("nan")
-        self.alt_true = np.zeros(0)  # (1 + M,): the plan, then the GMM means
+        self.alt_true = np.full(1, np.nan)  # (1 + M,): the plan, then the GMM means
         self.alt_pred = np.zeros(0)
         self.gen = torch.Generator()
         policy.agent.keep_plan = True
@@ -57,6 +56,11 @@ class _PlanTruth:
     @property
     def last_trace(self) -> dict[str, torch.Tensor]:
         return self.policy.last_trace
+
+    @property
+    def true_cost(self) -> float:
+        """The executed plan's true H-step cost at the last decision."""
+        return float(self.alt_true[0])
 
     def episode_stats(self) -> dict[str, float]:
         return self.policy.episode_stats()
@@ -109,7 +113,6 @@ class _PlanTruth:
         seqs = torch.cat([trace.plan[:1], trace.gmm_means[0]], 0).float()  # (1 + M, H, A)
         self.alt_true = np.array([self._play(x) for x in seqs.double().numpy()])
         self.alt_pred = self._predict(seqs)
-        self.true_cost = float(self.alt_true[0])
         return action
 
 
@@ -152,7 +155,6 @@ def audit(
                     "w": [float(x) for x in trace["router_weights"][0]],
                     "cost": float(info["cost"]),
                     "crashed": bool(info["crashed"]),
-                    "plan_true_cost": truth.true_cost if truth is not None else float("nan"),
                     "alt_true": truth.alt_true if truth is not None else None,
                     "alt_pred": truth.alt_pred if truth is not None else None,
                 }
@@ -204,7 +206,7 @@ def audit(
 def _truth_stats(sel: list[dict[str, Any]], d_h: float) -> dict[str, float]:
     """The executed plans' predicted against true H-step cost over the steps ``sel``."""
     pred = np.array([s["plan_cost"] for s in sel])
-    true = np.array([s["plan_true_cost"] for s in sel])
+    true = np.array([s["alt_true"][0] for s in sel])
     judged = pred <= d_h
     return {
         "predicted_cost": float(pred.mean()),
