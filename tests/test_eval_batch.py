@@ -128,8 +128,29 @@ def test_planner_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint)
     assert rec["steps"] >= 1
     with pytest.raises(ConfigError, match="horizn"):
         CheckpointBatchPolicy(checkpoint, cfg, {"planner": {"horizn": 5}})
-    with pytest.raises(ValueError, match=r"planner\.<key>"):
+    with pytest.raises(ValueError, match=r"world_model\.deter: an evaluation may change only"):
         CheckpointBatchPolicy(checkpoint, cfg, {"world_model": {"deter": 8}})
+
+
+def test_an_evaluation_may_read_the_cost_head_without_its_unweighting(checkpoint):
+    """``world_model.cost_unweight=false`` reads the trained cost head as trained (up-weighted
+    positive costs): the same weights, a predicted cost never below the calibrated one."""
+    import torch
+
+    cfg = env_cfg("medium")
+    base = CheckpointBatchPolicy(checkpoint, cfg, {})
+    raw = CheckpointBatchPolicy(checkpoint, cfg, {"world_model": {"cost_unweight": False}})
+    assert base.cfg.world_model.cost_unweight and not raw.cfg.world_model.cost_unweight
+    wm_a, wm_b = base.agent.parts.world_model, raw.agent.parts.world_model
+    assert all(
+        torch.equal(a, b) for a, b in zip(wm_a.state_dict().values(), wm_b.state_dict().values(), strict=True)
+    )
+    feat = torch.randn(64, wm_a.feat_dim)
+    with torch.no_grad():
+        calibrated, inflated = wm_a.predict(feat).cost, wm_b.predict(feat).cost
+    assert bool((inflated >= calibrated - 1e-6).all()) and bool((inflated > calibrated + 1e-4).any())
+    (rec,) = run_episode_group([HighwayCMDPEnv(cfg)], raw, [3])
+    assert rec["steps"] >= 1
 
 
 def test_rule_expert_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint):

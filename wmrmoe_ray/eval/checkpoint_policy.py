@@ -26,27 +26,44 @@ from wmrmoe_ray.rllib.policy_file import (
     resolve_checkpoint_dir,
 )
 
+# world-model keys an evaluation may change: they act on the predictions, not on any weight
+WORLD_MODEL_EVAL_KEYS = ("cost_unweight",)
+
 
 def build_agent(
     payload: dict[str, Any],
     planner: dict[str, Any] | None = None,
     rule: dict[str, Any] | None = None,
     safety: dict[str, Any] | None = None,
+    world_model: dict[str, Any] | None = None,
 ) -> tuple[Any, Any, float]:
     """Parts and :class:`Agent` from a payload; returns ``(agent, method_cfg, lambda)``.
 
     ``planner``, ``rule`` and ``safety`` override the checkpoint's planner, rule-expert and rule
     safety layer settings (strictly validated): none has weights, so the horizon, budget ``d_H``,
     candidates, the rule expert's IDM/MOBIL parameters, or whether the safety layer acts may
-    differ from training's. A checkpoint saved before the safety layer left the planner is
-    migrated (:meth:`MethodConfig.from_saved`).
+    differ from training's. ``world_model`` may set only :data:`WORLD_MODEL_EVAL_KEYS` (how the
+    trained heads are read, e.g. ``cost_unweight``). A checkpoint saved before the safety layer
+    left the planner is migrated (:meth:`MethodConfig.from_saved`).
     """
     from wmrmoe_ray.core.agent import Agent
     from wmrmoe_ray.core.config import MethodConfig, build_parts
     from wmrmoe_ray.core.safety import migrate_saved
 
     method = migrate_saved(dict(payload["method"]))
-    for section, override in (("planner", planner), ("rule", rule), ("safety", safety)):
+    bad = sorted(set(world_model or {}) - set(WORLD_MODEL_EVAL_KEYS))
+    if bad:
+        raise ValueError(
+            f"world_model.{bad[0]}: an evaluation may change only world_model."
+            f"{', world_model.'.join(WORLD_MODEL_EVAL_KEYS)} (the others are the trained weights' shape "
+            "or training settings); drop it or train with --method-set world_model.<key>=..."
+        )
+    for section, override in (
+        ("planner", planner),
+        ("rule", rule),
+        ("safety", safety),
+        ("world_model", world_model),
+    ):
         if override:
             method = {**method, section: {**method.get(section, {}), **override}}
     cfg = MethodConfig.from_dict(method)
@@ -94,14 +111,14 @@ class CheckpointBatchPolicy:
         self.act_mode = str(options.pop("act", "plan"))
         if self.act_mode not in ("plan", "actor"):
             raise ValueError(f"act={self.act_mode!r}: choose act=plan (the planner, default) or act=actor")
-        sections = {name: options.pop(name, {}) for name in ("planner", "rule", "safety")}
+        sections = {name: options.pop(name, {}) for name in ("planner", "rule", "safety", "world_model")}
         flat = [name for name, value in sections.items() if not isinstance(value, dict)]
         if options or flat:
             bad = sorted(options) or flat
             raise ValueError(
-                f"checkpoint policies take the options 'seed', 'act', 'planner.<key>', 'rule.<key>' and "
-                f"'safety.<key>' (e.g. act=actor, planner.cost_budget=0.5, rule.kp_lateral=1.0, "
-                f"safety.layer=rule), got {bad}"
+                f"checkpoint policies take the options 'seed', 'act', 'planner.<key>', 'rule.<key>', "
+                f"'safety.<key>' and {', '.join(f'world_model.{k}' for k in WORLD_MODEL_EVAL_KEYS)} (e.g. "
+                f"act=actor, planner.cost_budget=0.5, rule.kp_lateral=1.0, safety.layer=rule), got {bad}"
             )
         payload = load_policy_payload(resolve_checkpoint_dir(path))
         self.agent, self.cfg, self.lagrange_lambda = build_agent(payload, **sections)
