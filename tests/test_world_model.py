@@ -352,3 +352,40 @@ def test_open_loop_loss_trains_the_prior_and_not_the_decoder():
 def test_open_loop_horizon_is_checked_against_the_sequence():
     with pytest.raises(ConfigError, match="open_loop_horizon"):
         from_mapping(WorldModelConfig, {"seq_len": 8, "open_loop_horizon": 8})
+
+
+def test_physical_obs_units_symlog_metres_and_decode_back_to_normalised_features():
+    """obs_units="physical": the encoder reads and the decoder predicts symlog of each feature
+    times its layout scale (a 10 m gap and a 20 m one differ by ~0.65 there, by ~0.1 normalised);
+    decode() returns normalised features again; the weights are the same as normalised's."""
+    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+    from wmrmoe_ray.core.networks import symlog
+
+    phys = model(0, dataclasses.replace(TINY, obs_units="physical"))
+    norm = model(0)
+    assert phys.state_dict().keys() == norm.state_dict().keys()
+    scale = torch.tensor(DEFAULT_LAYOUT.offsets_scales()[1], dtype=torch.float32)
+    scale[0] = 1.0  # the ego's progress stays normalised
+    obs = make_batch()["obs"]
+    assert torch.allclose(phys.obs_target(obs), symlog(obs * scale))
+    assert torch.equal(norm.obs_target(obs), symlog(obs))
+    gap = torch.zeros(2, D)
+    gap[:, 6] = torch.tensor([10.0, 20.0]) / scale[6]  # the nearest neighbour's dx
+    d_phys, d_norm = (m.obs_target(gap)[:, 6] for m in (phys, norm))
+    assert float(d_phys[1] - d_phys[0]) > 0.6 > 0.12 > float(d_norm[1] - d_norm[0])
+    # the decoder's output maps back to the normalised features, inside [-1, 1]
+    with torch.no_grad():
+        phys.decoder.out.weight.zero_()
+        phys.decoder.out.bias.copy_(symlog(obs[0, 0] * scale))
+        dec = phys.decode(torch.zeros(1, phys.feat_dim))
+    assert torch.allclose(dec[0], obs[0, 0], atol=1e-5)
+    # and the loss trains on the new targets
+    loss, metrics, _ = phys.loss(make_batch())
+    assert torch.isfinite(loss) and metrics["wm/recon"] > 0
+
+
+def test_obs_units_are_checked():
+    with pytest.raises(ConfigError, match="obs_units='metres'"):
+        dataclasses.replace(TINY, obs_units="metres").validate()
+    with pytest.raises(ConfigError, match="obs_dim 12"):
+        dataclasses.replace(TINY, obs_units="physical", obs_dim=12).validate()

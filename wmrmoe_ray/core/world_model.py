@@ -18,14 +18,17 @@ Batch conventions (the RLlib learner fills these; all ``(B, T, ...)``):
 
 Loss (eq. L(theta), DreamerV3 form; per step, averaged over B and T)::
 
-    L = w_o |dec(feat) - symlog(o)|^2 + w_r CE_twohot(r) + w_c u(c) CE_twohot(c) + w_cont BCE(cont)
+    L = w_o |dec(feat) - symlog(s o)|^2 + w_r CE_twohot(r) + w_c u(c) CE_twohot(c) + w_cont BCE(cont)
         + beta_dyn max(F, KL[sg(q) || p]) + beta_rep max(F, KL[q || sg(p)])
 
-with free bits ``F`` (``free_nats``), KL balancing (``beta_dyn``, ``beta_rep``), unimix on both
-prior and posterior, and ``u(c) = cost_pos_weight`` where ``c >= cost_pos_threshold`` (SafeDreamer
-up-weights positive-cost steps x10), else 1; ``predict`` divides that weight back out of the
-learned cost distribution (``cost_unweight``), so its expected cost stays calibrated. The paper's
-single ``beta`` is split DreamerV3's way.
+with ``s = 1`` (``obs_units = "normalised"``) or the layout's per-feature scales (``"physical"``:
+centred metres and m/s, so that symlog resolves a 10 m gap from a 20 m one as DreamerV3's symlog
+of raw vectors does; the encoder reads the same ``symlog(s o)``), free bits ``F``
+(``free_nats``), KL balancing (``beta_dyn``, ``beta_rep``), unimix on both prior and posterior,
+and ``u(c) = cost_pos_weight`` where ``c >= cost_pos_threshold`` (SafeDreamer up-weights
+positive-cost steps x10), else 1; ``predict`` divides that weight back out of the learned cost
+distribution (``cost_unweight``), so its expected cost stays calibrated. The paper's single
+``beta`` is split DreamerV3's way.
 
 Reward and cost heads are two-hot regressions (:class:`wmrmoe_ray.core.networks.TwoHot`); the cost
 grid is uniform in ``symlog(c / cost_scale)`` so that the small risk-field costs are resolved, and
@@ -56,6 +59,7 @@ from wmrmoe_ray.core.networks import (
 from wmrmoe_ray.core.protocols import Prediction, State
 from wmrmoe_ray.core.strict_config import ConfigError, check_range
 
+OBS_UNITS = ("normalised", "physical")
 BATCH_KEYS = ("obs", "prev_action", "reward", "cost", "cont", "is_first")
 
 
@@ -98,6 +102,10 @@ class WorldModelConfig:
     open_loop_horizon: int = 0  # K
     open_loop_stride: int = 4
     open_loop_weight: float = 1.0
+    # the units the encoder reads and the decoder predicts, under symlog: "normalised" (the env's
+    # [-1, 1] features, today's), or "physical" (each feature times its layout scale: metres, m/s;
+    # DreamerV3 symlogs the raw vector so that small gaps are resolved; docs/WORLD_MODEL.md)
+    obs_units: str = "normalised"
 
     def validate(self) -> None:
         for name in ("obs_dim", "action_dim", "deter", "stoch_groups", "hidden", "head_hidden"):
@@ -130,6 +138,15 @@ class WorldModelConfig:
         check_range("world_model.open_loop_horizon", self.open_loop_horizon, 0, self.seq_len - 1)
         check_range("world_model.open_loop_stride", self.open_loop_stride, 1)
         check_range("world_model.open_loop_weight", self.open_loop_weight, 0.0)
+        if self.obs_units not in OBS_UNITS:
+            raise ConfigError(
+                f"world_model.obs_units={self.obs_units!r}: choose one of {', '.join(map(repr, OBS_UNITS))}."
+            )
+        if self.obs_units == "physical" and self.obs_dim != DEFAULT_LAYOUT.obs_dim:
+            raise ConfigError(
+                f"world_model.obs_units='physical' needs the layout's observation (obs_dim "
+                f"{DEFAULT_LAYOUT.obs_dim}), not obs_dim {self.obs_dim}; use obs_units='normalised'."
+            )
         if self.bins % 2 == 0:
             raise ConfigError(
                 f"world_model.bins={self.bins} must be odd so that 0 is a bin centre; use {self.bins + 1}."
@@ -159,6 +176,15 @@ class _GRUCell(nn.Module):
         cand = torch.tanh(reset * cand)
         update = torch.sigmoid(update - 1.0)
         return update * cand + (1.0 - update) * h
+
+
+def physical_scales() -> list[float]:
+    """Per-feature factors of ``obs_units = "physical"``: the layout's scales (normalised feature x
+    scale = centred metres, m/s), except the ego's progress ``x``, which stays normalised: centred
+    on 500 m, symlog would ask for metre precision of a feature no dynamics depends on."""
+    scales = [float(v) for v in DEFAULT_LAYOUT.offsets_scales()[1]]
+    scales[0] = 1.0
+    return scales
 
 
 class RSSMWorldModel(nn.Module):
@@ -194,6 +220,10 @@ class RSSMWorldModel(nn.Module):
         )
         self.register_buffer("_cost_shift", shift if cfg.cost_unweight else None, persistent=False)
         self._cost_shift: torch.Tensor | None
+        # obs_units="physical": normalised features times their scales before symlog (not saved)
+        units = torch.tensor(physical_scales(), dtype=torch.float32)
+        self.register_buffer("_obs_scale", units if cfg.obs_units == "physical" else None, persistent=False)
+        self._obs_scale: torch.Tensor | None
         self.to(device)
 
     # -- protocol --------------------------------------------------------------------------
@@ -268,7 +298,14 @@ class RSSMWorldModel(nn.Module):
         return Prediction(reward=reward, cost=cost, cont=torch.sigmoid(cont_logit))
 
     def decode(self, feat: torch.Tensor) -> torch.Tensor:
-        return symexp(self.decoder(feat)).clamp(-1.0, 1.0)
+        out = symexp(self.decoder(feat))
+        return (out if self._obs_scale is None else out / self._obs_scale).clamp(-1.0, 1.0)
+
+    def obs_target(self, obs: torch.Tensor) -> torch.Tensor:
+        """What the encoder reads and the decoder predicts for normalised observations ``obs``:
+        ``symlog(obs)``, or with ``obs_units="physical"`` ``symlog(obs * scale)`` (centred
+        metres and m/s, :func:`physical_scales`)."""
+        return symlog(obs if self._obs_scale is None else obs * self._obs_scale)
 
     # -- acting and training ---------------------------------------------------------------
     def initial_state(self, batch_size: int) -> State:
@@ -292,7 +329,7 @@ class RSSMWorldModel(nn.Module):
         """
         state, prev_action = self._reset(state, prev_action, is_first)
         prior = self.img_step(state, prev_action, generator, sample)
-        post = self._posterior(prior["deter"], self.encoder(symlog(obs)), generator, sample)
+        post = self._posterior(prior["deter"], self.encoder(self.obs_target(obs)), generator, sample)
         return post, prior
 
     def observe(
@@ -330,7 +367,7 @@ class RSSMWorldModel(nn.Module):
         if state is None:
             state = init
         assert state is not None
-        embed = self.encoder(symlog(obs))
+        embed = self.encoder(self.obs_target(obs))
         action = prev_action * (1.0 - is_first.to(prev_action.dtype))[..., None]  # a_{t-1}, 0 at a reset
         # the input-only halves for all steps, time-major so that step i's slice is contiguous
         cell = _Cell(self)
@@ -399,7 +436,7 @@ class RSSMWorldModel(nn.Module):
 
         posts, priors = self.observe(obs, batch["prev_action"], is_first)
         feat = self.features(posts)
-        recon = (self.decoder(feat) - symlog(obs)).pow(2).sum(-1)
+        recon = (self.decoder(feat) - self.obs_target(obs)).pow(2).sum(-1)
         reward_logits, cost_logits = self.reward_head(feat), self.cost_head(feat)
         cont_logit = self.cont_head(feat).squeeze(-1)
         reward_l = self.reward_bins.loss(reward_logits, reward)

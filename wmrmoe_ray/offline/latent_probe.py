@@ -54,7 +54,7 @@ def latent_parts(wm: Any, episodes: list[dict[str, np.ndarray]]) -> tuple[dict[s
             cols["z sample"].append(posts["stoch"][0].flatten(1))
             cols["z probabilities"].append(probs)
             cols["h + z probabilities"].append(torch.cat([posts["deter"][0], probs], 1))
-            cols["encoder embedding"].append(wm.encoder(symlog(obs)))
+            cols["encoder embedding"].append(wm.encoder(wm.obs_target(obs)))
             cols["observation"].append(symlog(obs))
             cols["own"].append(wm.decode(wm.features({k: v[0] for k, v in posts.items()})))
             obs_all.append(obs)
