@@ -474,3 +474,49 @@ def test_offline_mode_evaluates_a_checkpoints_world_model(run_dir, tmp_path, one
         wm_check.main([*argv[:-4], "--model", str(empty), "--out", str(tmp_path / "x"), "--no-progress"]) != 0
     )
     assert not (tmp_path / "x").exists()
+
+
+class _SeeingModel:
+    """A stand-in world model whose posterior is the observation itself and whose cost head reads
+    its first feature x 5; its prior step adds the action to it (so one step ahead it sees a
+    collision only if the action says so)."""
+
+    def observe(self, obs, prev, first, generator=None):
+        return {"deter": obs}, {"deter": obs}
+
+    def features(self, state):
+        return state["deter"]
+
+    def img_step(self, state, action, generator=None):
+        return {"deter": state["deter"] + action[..., :1]}
+
+    def predict(self, feat):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(cost=5.0 * feat[..., 0])
+
+
+def test_crash_step_recognition_reads_the_cost_at_the_collision_step():
+    from wmrmoe_ray.offline.wm_check import crash_step_recognition, crash_step_table
+
+    eps = []
+    for n, crash_at in ((6, 5), (4, None)):
+        obs = np.zeros((n, 3), np.float32)
+        prev = np.zeros((n, 2), np.float32)
+        crashed = np.zeros(n, bool)
+        cost = np.zeros(n, np.float32)
+        if crash_at is not None:
+            obs[crash_at, 0] = 1.0  # the collision's observation
+            prev[crash_at, 0] = 0.5  # the action into it: one step ahead the prior sees half of it
+            crashed[crash_at], cost[crash_at] = True, 5.2
+        first = np.zeros(n, bool)
+        first[0] = True
+        eps.append({"obs": obs, "prev_action": prev, "is_first": first, "crashed": crashed, "cost": cost})
+    rec = crash_step_recognition(_SeeingModel(), eps, seed=0)
+    assert rec["collision_steps"] == 1 and rec["realised_cost_at_collisions"] == pytest.approx(5.2)
+    assert rec["posterior"]["predicted_at_collisions"] == pytest.approx(5.0)
+    assert rec["posterior"]["predicted_elsewhere"] == pytest.approx(0.0)
+    assert rec["posterior"]["auroc"] == pytest.approx(1.0)
+    assert rec["prior_1"]["predicted_at_collisions"] == pytest.approx(2.5)
+    assert rec["prior_1"]["auroc"] == pytest.approx(1.0)
+    assert "| posterior (has seen the step) | 5.000 | 0.000 | 1.000 |" in "\n".join(crash_step_table(rec))

@@ -475,6 +475,62 @@ def world_model_predictions(
     }
 
 
+def crash_step_recognition(wm: Any, episodes: list[dict[str, np.ndarray]], seed: int) -> dict[str, Any]:
+    """Does the cost head see a collision where one is? On every step of every episode: the cost
+    predicted on the posterior (which has seen ``o_t``, the collision's observation at a collision
+    step) and one prior step ahead (from the posterior at ``t - 1`` under the real action), at the
+    collision steps against all others: their means, the realised cost at the collision steps,
+    and the AUROC of the predicted cost for "this step is a collision"."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    pred: dict[str, list[np.ndarray]] = {"posterior": [], "prior_1": []}
+    real, crash = [], []
+    with torch.no_grad():
+        for ep in episodes:
+            prev = torch.as_tensor(ep["prev_action"])
+            obs, first = torch.as_tensor(ep["obs"])[None], torch.as_tensor(ep["is_first"])[None]
+            posts, _ = wm.observe(obs, prev[None], first, generator=g)
+            post = {k: v[0] for k, v in posts.items()}
+            pred["posterior"].append(wm.predict(wm.features(post)).cost.numpy())
+            before = {k: v[:-1] for k, v in post.items()}
+            one = wm.predict(wm.features(wm.img_step(before, prev[1:], g))).cost.numpy()
+            pred["prior_1"].append(np.r_[np.nan, one])  # no prior step into an episode's first row
+            real.append(ep["cost"])
+            crash.append(ep["crashed"] & ~ep["is_first"])
+    cost, is_crash = np.concatenate(real), np.concatenate(crash)
+    out: dict[str, Any] = {"collision_steps": int(is_crash.sum()), "realised_cost_at_collisions": math.nan}
+    if is_crash.any():
+        out["realised_cost_at_collisions"] = float(cost[is_crash].mean())
+    for name, values in pred.items():
+        p = np.concatenate(values)
+        ok = np.isfinite(p)
+        out[name] = {
+            "predicted_at_collisions": float(p[ok & is_crash].mean()) if (ok & is_crash).any() else math.nan,
+            "predicted_elsewhere": float(p[ok & ~is_crash].mean()),
+            "auroc": auroc(p[ok], is_crash[ok]),
+        }
+    return out
+
+
+def crash_step_table(rec: dict[str, Any] | None) -> list[str]:
+    """Markdown rows of :func:`crash_step_recognition`."""
+    if not rec:
+        return []
+    lines = [
+        f"Collision steps recognised ({rec['collision_steps']} collision steps; realised cost there "
+        f"{rec['realised_cost_at_collisions']:.2f}): the cost predicted at the step itself",
+        "",
+        "| from | predicted at collision steps | predicted elsewhere | AUROC, step is a collision |",
+        "|---|---|---|---|",
+    ]
+    for name, label in (("posterior", "posterior (has seen the step)"), ("prior_1", "prior, one step ahead")):
+        m = rec[name]
+        cells = (m["predicted_at_collisions"], m["predicted_elsewhere"], m["auroc"])
+        lines.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in cells) + " |")
+    return [*lines, ""]
+
+
 # the decoded quantities judged against the observation, in physical units: name -> (column,
 # velocity column for the constant-velocity reference or None); ``nb0`` is the nearest neighbour
 DECODED = {"ego_y_m": (1, 3), "ego_vx_mps": (2, None), "nb0_dx_m": (6, 8), "nb0_dy_m": (7, 9)}
@@ -739,6 +795,7 @@ def evaluate(
             "predicted_discounted_cost_mean": float(w["dc"].mean()),
         },
         "decode_errors": decode_error_means(w),
+        "crash_steps": crash_step_recognition(wm, episodes, seed),
         "auroc_by_steps_to_collision": {
             "world_model": auroc_by_lead(w["dc"], r["steps_to_collision"], horizon),
             "constant_velocity": auroc_by_lead(c["dc"], r["steps_to_collision"], horizon),
@@ -845,6 +902,7 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         *decode_error_table(ev.get("decode_errors", {})),
         *lead_table(ev.get("auroc_by_steps_to_collision", {})),
+        *crash_step_table(ev.get("crash_steps")),
     ]
     return "\n".join(lines)
 
@@ -1208,6 +1266,7 @@ def evaluate_policy(
         pr["world_model"]["termination"], label
     )
     out["decode_errors"] = decode_error_means(pr["world_model"])
+    out["crash_steps"] = crash_step_recognition(wm, episodes, args.seed)
     lead = pr["real"]["steps_to_collision"]
     out["auroc_by_steps_to_collision"] = {
         name: auroc_by_lead(pr[name]["dc"], lead, horizon) for name in ("world_model", "constant_velocity")
@@ -1274,6 +1333,7 @@ def markdown_policy(results: dict[str, Any]) -> str:
         "",
         *decode_error_table(ev.get("decode_errors", {})),
         *lead_table(ev.get("auroc_by_steps_to_collision", {})),
+        *crash_step_table(ev.get("crash_steps")),
     ]
     return "\n".join(lines)
 
