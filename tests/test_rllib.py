@@ -642,22 +642,27 @@ def test_sigterm_and_an_ignored_sigint_end_training_with_a_checkpoint(tmp_path):
     proc.wait(timeout=60)
     rows3 = pq.read_table(out / "results.parquet").to_pylist()
     saved = torch.load(out / "checkpoint" / "wmrmoe_policy.pt", weights_only=True)
-    proc, _ = _train_until_iterations(out, ["--resume"], 1, sigint_ignored=False)
+    proc, lines = _train_until_iterations(out, ["--resume"], 1, sigint_ignored=False)
     try:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=120) == 130
     finally:
         proc.kill()
+    # the killed run's last checkpoint: the iteration before the resumed run's first (a kill between
+    # a row and its checkpoint leaves rows after the checkpoint, which the resume drops)
+    first = next(int(line.split("|")[0].split()[1]) for line in lines if line.startswith("iter "))
+    kept = first - 1
+    assert 1 <= kept <= len(rows3)
     rows4 = pq.read_table(out / "results.parquet").to_pylist()
     assert [r["iteration"] for r in rows4] == list(range(1, len(rows4) + 1))
-    assert len(rows4) > len(rows3)  # the resumed run added rows after the checkpoint's
-    assert [r["env_steps"] for r in rows4[: len(rows3)]] == [r["env_steps"] for r in rows3]
+    assert len(rows4) > kept  # the resumed run added rows after the checkpoint's
+    assert [r["env_steps"] for r in rows4[:kept]] == [r["env_steps"] for r in rows3[:kept]]
     steps = [r["env_steps"] for r in rows4]
     assert steps == sorted(steps) and len(set(steps)) == len(steps)  # no gap, no duplicate
     # the counters go on from the checkpoint the killed run left
-    assert rows4[len(rows3)]["learner_updates"] >= rows3[-1]["learner_updates"]
-    assert rows4[len(rows3)]["env_steps"] > rows3[-1]["env_steps"]
-    assert float(saved["state_dict"]["lagrange_lambda"]) == pytest.approx(rows3[-1]["lambda"])
+    assert rows4[kept]["learner_updates"] >= rows3[kept - 1]["learner_updates"]
+    assert rows4[kept]["env_steps"] > rows3[kept - 1]["env_steps"]
+    assert float(saved["state_dict"]["lagrange_lambda"]) == pytest.approx(rows3[kept - 1]["lambda"])
 
 
 def test_a_non_finite_loss_skips_the_update_and_a_run_of_them_stops_training(ray_local):
