@@ -28,17 +28,20 @@ from typing import Any
 
 import numpy as np
 
+from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
+from wmrmoe_ray.envs.config import CMDPConfig
+
 KINDS = (
     "rear-end (ego into the car ahead)",
     "struck from behind",
     "ego's lane change",
     "other's lane change",
 )
-DT = 0.1  # [s] one env step at 10 Hz
+DT = 1.0 / CMDPConfig().policy_frequency  # [s] one env step (the recordings' default env)
 
 
 def classify(
-    ego: np.ndarray, others: np.ndarray, lookback: int = 10, lane_width: float = 4.0
+    ego: np.ndarray, others: np.ndarray, lookback: int = 10, lane_width: float = DEFAULT_LAYOUT.lane_width
 ) -> dict[str, Any]:
     """One collision: ``ego (T, 3)`` and ``others (T, V, 3)`` poses (x, y, heading), the last frame
     the collision's. Returns its kind, the struck vehicle's index and the speeds at the look-back."""
@@ -73,8 +76,6 @@ def crash_kinds(eval_dirs: Sequence[str], lookback: int = 10) -> dict[str, Any]:
     """Every recorded collision of ``eval_dirs`` classed (module docstring), with counts per kind."""
     import pyarrow.parquet as pq
 
-    from wmrmoe_ray.core.layout import DEFAULT_LAYOUT
-
     rows: list[dict[str, Any]] = []
     recorded = 0
     for d in eval_dirs:
@@ -93,7 +94,7 @@ def crash_kinds(eval_dirs: Sequence[str], lookback: int = 10) -> dict[str, Any]:
                 continue
             ego = np.asarray(t["ego"], dtype=np.float64)
             others = np.asarray(t["others"], dtype=np.float64)
-            row = classify(ego, others, lookback, DEFAULT_LAYOUT.lane_width)
+            row = classify(ego, others, lookback)
             rows.append({"eval_dir": d, "density": t["density_level"], "seed": int(t["seed"]), **row})
     summary = {}
     for kind in KINDS:
