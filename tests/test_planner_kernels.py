@@ -146,10 +146,11 @@ def test_packed_step_equals_img_step_and_predict():
         ),
     ],
 )
-def test_fused_kernel_plans_what_the_reference_plans(preset, overrides, batch):
+@pytest.mark.parametrize("kernel", ["fused", "native"])
+def test_fused_kernel_plans_what_the_reference_plans(preset, overrides, batch, kernel):
     cfg, parts, obs, state = _setup(preset, overrides, batch)
     ref = _decisions(cfg, parts, obs, state, "reference")
-    new = _decisions(cfg, parts, obs, state, "fused")
+    new = _decisions(cfg, parts, obs, state, kernel)
     _assert_same(ref, new)
     # the comparison can fail: another seed's plans differ from these
     other = _decisions(cfg, parts, obs, state.copy() | {"deter": state["deter"] + 0.5}, "fused")
@@ -166,3 +167,75 @@ def test_compiled_kernel_plans_what_the_eager_kernel_plans():
 def test_kernel_setting_is_validated():
     with pytest.raises(Exception, match=r"planner\.kernel"):
         MethodConfig.from_preset("debug", {"planner": {"kernel": "fast"}})
+
+
+def _native_or_skip() -> None:
+    from wmrmoe_ray.core.native_step import NativeUnavailable, native_lib
+
+    try:
+        native_lib()
+    except NativeUnavailable as exc:
+        pytest.skip(f"the C step is not available here: {exc}")
+
+
+@pytest.mark.parametrize("sample", [True, False])
+def test_native_step_computes_the_fused_step(sample):
+    """The C step's every output against the eager fused step's, on the cpu preset's model."""
+    _native_or_skip()
+    cfg = MethodConfig.from_preset("cpu")
+    torch.manual_seed(0)
+    wm = build_parts(cfg).world_model.eval()
+    with torch.no_grad():
+        for p in wm.parameters():  # away from the initialisation's zeros and ones
+            p.add_(0.05 * torch.randn_like(p))
+    R, G, C = 300, cfg.world_model.stoch_groups, cfg.world_model.stoch_classes
+    state = {
+        "deter": torch.randn(R, cfg.world_model.deter),
+        "stoch": F.one_hot(torch.randint(0, C, (R, G)), C).float(),
+    }
+    fused, native = PackedRSSM(wm), PackedRSSM(wm, native=True)
+    assert native.native and not fused.native
+    deter, _, z_in = fused.start(state, 1)
+    with torch.no_grad():
+        for k in range(4):
+            a = torch.rand(R, 2, generator=torch.Generator().manual_seed(k)) * 2 - 1
+            ref = fused.step(deter, z_in, a, torch.Generator().manual_seed(10 + k), sample)
+            out = native.step(deter, z_in, a, torch.Generator().manual_seed(10 + k), sample)
+            assert torch.equal(out.classes, ref.classes)
+            for name in ("deter", "z_in", "reward", "cost", "cont"):
+                torch.testing.assert_close(
+                    getattr(out, name), getattr(ref, name), rtol=1e-5, atol=2e-5, msg=name
+                )
+            deter, z_in = ref.deter, ref.z_in
+    # the comparison can fail: other inputs give other outputs
+    other = native.step(deter + 0.5, z_in, a, torch.Generator().manual_seed(0), sample)
+    assert not torch.allclose(other.deter, ref.deter, atol=1e-3)
+
+
+def test_native_kernel_falls_back_to_the_fused_step_where_it_cannot_run(monkeypatch, tmp_path):
+    """No C compiler: a warning naming the cause, and the fused step's plans."""
+    from wmrmoe_ray.core import imagination, native_step
+
+    native_step.native_lib.cache_clear()
+    imagination._warn_once.cache_clear()
+    monkeypatch.setenv("WMRMOE_NATIVE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    try:
+        cfg, parts, obs, state = _setup("debug", {}, 2)
+        with pytest.warns(UserWarning, match="no C compiler"):
+            new = _decisions(cfg, parts, obs, state, "native", n=2)
+        _assert_same(_decisions(cfg, parts, obs, state, "fused", n=2), new)
+    finally:
+        native_step.native_lib.cache_clear()
+
+
+def test_a_resume_may_change_the_kernel_but_not_the_method():
+    """``--resume`` compares the saved method without ``planner.kernel`` (same plans either way)."""
+    from wmrmoe_ray.training import _identity
+
+    native = MethodConfig.from_preset("cpu").to_dict()
+    fused = MethodConfig.from_preset("cpu", {"planner": {"kernel": "fused"}}).to_dict()
+    other = MethodConfig.from_preset("cpu", {"planner": {"kernel": "fused", "candidates": 256}}).to_dict()
+    assert native != fused and _identity(native) == _identity(fused)
+    assert _identity(other) != _identity(fused)
+    assert fused["planner"]["kernel"] == "fused"  # the comparison does not change what it compares

@@ -263,7 +263,7 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         else:
             saved_method = saved["method"]
-        if saved_method != method.to_dict() or saved["env_config"] != env_cfg.to_dict():
+        if _identity(saved_method) != _identity(method.to_dict()) or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
                 "resume with the same --preset/--method-set/--env-set, or start a new --out."
@@ -280,6 +280,19 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError("--learner-device cuda: this machine has no CUDA GPU; use --learner-device cpu.")
     check_address(args.address)
     return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt, "resume_from": resume_from}
+
+
+# settings of how a run computes, not of what it learns: a resume may change them
+EXECUTION_KEYS = (("planner", "kernel"),)  # the same plans to float32 rounding (docs/PLANNER.md "Kernels")
+
+
+def _identity(method: dict[str, Any]) -> dict[str, Any]:
+    """``method`` without :data:`EXECUTION_KEYS`: what must match for ``--resume``."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in method.items()}
+    for section, key in EXECUTION_KEYS:
+        if isinstance(out.get(section), dict):
+            out[section].pop(key, None)
+    return out
 
 
 PREVIOUS_SUFFIX = ".prev"  # the checkpoint before the newest (save_checkpoint keeps two)

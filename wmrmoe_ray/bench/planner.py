@@ -15,8 +15,8 @@ products instead of multiplying them, so they count fewer than the reference ker
 
 Alternating with the decisions (so that a change in the machine's speed hits both alike) it times
 the **floor**, the same kernel's ``I`` passes of ``H`` imagination steps over ``B x N`` rows with
-nothing else, and prints ``planner_over_floor``; ``--reference`` also times the reference
-kernel's decisions the same way and prints ``speedup_vs_reference``.
+nothing else, and prints ``planner_over_floor``; ``--reference`` (or ``--against KERNEL``) also times that
+kernel's decisions the same way and prints ``speedup_vs_reference`` (``speedup_vs_KERNEL``).
 
 Example::
 
@@ -43,7 +43,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from wmrmoe_ray.cli.common import UsageError, add_assignments, parse_assignments
 from wmrmoe_ray.core.config import PRESETS, MethodConfig, build_parts
-from wmrmoe_ray.core.imagination import packed
+from wmrmoe_ray.core.imagination import kernel_for
 from wmrmoe_ray.core.layout import DEFAULT_LAYOUT, FEATURES_PER_VEHICLE
 from wmrmoe_ray.core.planner import PlannerConfig, PlanResult, plan
 from wmrmoe_ray.core.protocols import expand_state
@@ -114,7 +114,7 @@ def imagine_floor(wm: Any, state: dict[str, torch.Tensor], pc: PlannerConfig, ge
     R = B * pc.candidates
     actions = torch.rand(pc.horizon, R, pc.action_dim, generator=gen, device=gen.device) * 2.0 - 1.0
     actions = actions.to(state["deter"].device)
-    kernel = None if pc.kernel == "reference" else packed(wm, compiled=pc.kernel == "compiled")
+    kernel = kernel_for(wm, pc.kernel)
     for _ in range(pc.iterations):
         if kernel is not None:
             deter, _, z_in = kernel.start(state, pc.candidates)
@@ -135,15 +135,16 @@ def run(
     repeats: int,
     warmup: int,
     seed: int = 0,
-    reference: bool = False,
+    against: str | None = None,
 ) -> dict[str, Any]:
-    """Time ``repeats`` decisions and, alternating with them, the floor (and the reference kernel's
-    decisions with ``reference``); returns the benchmark record (without the matmul peak)."""
+    """Time ``repeats`` decisions and, alternating with them, the floor (and kernel ``against``'s
+    decisions, e.g. ``"reference"``); returns the benchmark record (without the matmul peak)."""
     parts, obs, state, gen = _setup(cfg, batch, device, seed)
     kwargs = dict(
         generator=gen, actor=parts.expert.actor, rule=parts.rule, router=parts.router, lagrange_lambda=0.1
     )
-    ref_cfg = dataclasses.replace(cfg.planner, kernel="reference")
+    reference = against is not None
+    ref_cfg = dataclasses.replace(cfg.planner, kernel=against or "reference")
 
     def decide(memory: Any, pc: PlannerConfig = cfg.planner) -> PlanResult:
         return plan(parts.world_model, state, obs, pc, memory=memory, **kwargs)  # type: ignore[arg-type]
@@ -202,8 +203,8 @@ def run(
     if reference:
         ref_median = statistics.median(ref_times)
         record |= {
-            "reference_median_ms": round(ref_median * 1e3, 3),
-            "speedup_vs_reference": round(ref_median / median, 3),
+            f"{against}_median_ms": round(ref_median * 1e3, 3),
+            f"speedup_vs_{against}": round(ref_median / median, 3),
         }
     return record
 
@@ -218,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=3, help="untimed decisions first (default: 3)")
     p.add_argument(
         "--kernel",
-        choices=["fused", "compiled", "reference"],
+        choices=["fused", "native", "compiled", "reference"],
         default=None,
         help="imagination kernel (planner.kernel; default: the preset's)",
     )
@@ -226,6 +227,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--reference",
         action="store_true",
         help="also time the reference kernel's decisions, alternating, and print the speedup",
+    )
+    p.add_argument(
+        "--against",
+        choices=["fused", "native", "compiled", "reference"],
+        default=None,
+        help="also time this kernel's decisions, alternating, and print the speedup (--reference: reference)",
     )
     add_assignments(
         p,
@@ -259,7 +266,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     repeats = args.repeats if args.repeats is not None else (5 if args.preset == "paper" else 50)
-    record = run(cfg, args.batch, device, max(1, repeats), max(0, args.warmup), reference=args.reference)
+    record = run(
+        cfg,
+        args.batch,
+        device,
+        max(1, repeats),
+        max(0, args.warmup),
+        against=args.against or ("reference" if args.reference else None),
+    )
     peak = matmul_peak_gflops(device, n=4096 if device.type == "cuda" else 1024)
     record |= {
         "threads": args.threads,

@@ -26,75 +26,19 @@ env runner's weights change between decisions); building costs a few small copie
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
-from typing import NamedTuple
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from wmrmoe_ray.core.native_step import NativeUnavailable, native_lib, native_step, pad_outputs, unsupported
 from wmrmoe_ray.core.protocols import LatentActor, State
 from wmrmoe_ray.core.rule_expert import RuleExpert
 from wmrmoe_ray.core.sac_lag import TanhGaussianActor
+from wmrmoe_ray.core.step_types import Block, ImagStep, StepSpec, StepWeights
 from wmrmoe_ray.core.world_model import RSSMWorldModel
-
-
-class Block(NamedTuple):
-    """One ``Linear -> LayerNorm -> SiLU`` block, the weight transposed for ``x @ w``."""
-
-    w: torch.Tensor  # (in, out)
-    b: torch.Tensor
-    ln_w: torch.Tensor
-    ln_b: torch.Tensor
-    eps: float
-
-
-class StepWeights(NamedTuple):
-    """Everything :func:`fused_step` reads, as plain tensors (inputs of a compiled graph)."""
-
-    in_w_action: torch.Tensor  # (A, hidden): the action rows of the prior's input layer
-    in_ln: tuple[torch.Tensor, torch.Tensor]
-    gru_w: torch.Tensor  # (hidden + deter, 3 deter)
-    gru_ln: tuple[torch.Tensor, torch.Tensor]
-    prior_body: tuple[Block, ...]
-    prior_out: tuple[torch.Tensor, torch.Tensor]
-    # (G C, hidden + 3 head_hidden): z's columns of the input layer and of the heads' first layers,
-    # each row also holding 1/G of those layers' biases (a sum over the G groups adds each once)
-    table: torch.Tensor
-    offsets: torch.Tensor  # (G,) long: g * C
-    heads_w: tuple[torch.Tensor, ...]  # per head (deter, head_hidden): the first layer on h
-    # (or, without hidden layers, one (deter, 2 bins + 1) output layer of all three)
-    heads_ln: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per head: its first LayerNorm
-    head_rest: tuple[tuple[Block, ...], ...]  # per head: its later hidden layers
-    head_out: tuple[tuple[torch.Tensor, torch.Tensor], ...]  # per head: (w, b) of its output layer
-    reward_values: torch.Tensor  # (bins,)
-    cost_values: torch.Tensor  # (bins,)
-    cost_shift: torch.Tensor  # (bins,) subtracted from the cost logits (zeros when not unweighting)
-
-
-class StepSpec(NamedTuple):
-    """The static part of a step (Python numbers: part of a compiled graph's key)."""
-
-    groups: int
-    classes: int
-    hidden: int
-    head_hidden: int
-    head_layers: int
-    unimix: float
-    eps_in: float
-    eps_gru: float
-    eps_heads: float
-
-
-class ImagStep(NamedTuple):
-    """One imagined step for R rows."""
-
-    deter: torch.Tensor  # (R, deter) h_{k+1}
-    classes: torch.Tensor  # (R, G) long: the classes of z_{k+1}
-    z_in: torch.Tensor  # (R, hidden): z_{k+1}'s contribution to the next step's input layer
-    reward: torch.Tensor  # (R,)
-    cost: torch.Tensor  # (R,)
-    cont: torch.Tensor  # (R,)
 
 
 def _ln(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, eps: float) -> torch.Tensor:
@@ -194,7 +138,7 @@ class PackedRSSM:
     a value needs ``[h, z]``.
     """
 
-    def __init__(self, model: RSSMWorldModel, compiled: bool = False) -> None:
+    def __init__(self, model: RSSMWorldModel, compiled: bool = False, native: bool = False) -> None:
         cfg = model.cfg
         self.model = model
         self.compiled = compiled
@@ -252,6 +196,22 @@ class PackedRSSM:
             eps_gru=float(gru_norm.eps),
             eps_heads=float(eps_heads),
         )
+        self.native = native and _native_ready(self.weights, self.spec)
+        self._prepare_native()
+
+    def _prepare_native(self) -> None:
+        """The C step's layout of the weights: contiguous read-out vectors, the padded output
+        layers (:func:`~wmrmoe_ray.core.native_step.pad_outputs`), the heads' first layers side by side."""
+        if not self.native:
+            return
+        w = self.weights
+        self.weights = w._replace(
+            reward_values=w.reward_values.contiguous(),
+            cost_values=w.cost_values.contiguous(),
+            cost_shift=w.cost_shift.contiguous(),
+            head_out=pad_outputs(w.head_out),
+        )
+        self.heads_w = torch.cat(w.heads_w, 1).contiguous()
 
     def start(self, state: State, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(deter, index, z_in)`` for ``state (B, ...)`` repeated ``n`` times per entry (B n rows)."""
@@ -282,6 +242,8 @@ class PackedRSSM:
         sample: bool = True,
     ) -> ImagStep:
         u = self.draw(deter.shape[0], generator, sample)
+        if self.native:
+            return native_step(self.weights, self.spec, self.heads_w, deter, z_in, action, u)
         if not self.compiled:
             return fused_step(self.weights, self.spec, deter, z_in, action, u)
         # one memory layout per row count: a compiled graph is specialised on its inputs' strides
@@ -309,8 +271,35 @@ class PackedRSSM:
         return _compiled_experts()[1](actor, feat, eps)
 
 
-def packed(dynamics: object, compiled: bool = False) -> PackedRSSM | None:
+def packed(dynamics: object, compiled: bool = False, native: bool = False) -> PackedRSSM | None:
     """A :class:`PackedRSSM` of ``dynamics`` if it is an :class:`RSSMWorldModel`, else None."""
     if isinstance(dynamics, RSSMWorldModel):
-        return PackedRSSM(dynamics, compiled=compiled)
+        return PackedRSSM(dynamics, compiled=compiled, native=native)
     return None
+
+
+def kernel_for(dynamics: object, kernel: str) -> PackedRSSM | None:
+    """The packed step ``planner.kernel`` names for ``dynamics`` (None: the protocol's path)."""
+    if kernel == "reference":
+        return None
+    return packed(dynamics, compiled=kernel == "compiled", native=kernel == "native")
+
+
+@functools.lru_cache(maxsize=8)
+def _warn_once(reason: str) -> None:
+    warnings.warn(f"planner.kernel='native' unavailable ({reason}); using the fused eager step", stacklevel=3)
+
+
+def _native_ready(weights: StepWeights, spec: StepSpec) -> bool:
+    """Whether the C step can run this model here (else a warning, once, and the fused step)."""
+    if weights.table.device.type != "cpu":
+        return False  # the C step is the CPU's: on a GPU the fused step is the fast one, no warning
+    reason = unsupported(weights, spec)
+    if reason is None:
+        try:
+            native_lib()
+        except NativeUnavailable as exc:
+            reason = str(exc)
+    if reason is not None:
+        _warn_once(reason)
+    return reason is None

@@ -75,7 +75,7 @@ from wmrmoe_ray.core.experts import (
     rl_actions,
 )
 from wmrmoe_ray.core.gmm import GMM, entropy_kl, fit_em, init_kmeanspp, standard_normal
-from wmrmoe_ray.core.imagination import PackedRSSM, packed
+from wmrmoe_ray.core.imagination import PackedRSSM, kernel_for
 from wmrmoe_ray.core.layout import ACTION_DIM, DEFAULT_LAYOUT, EGO_FEATURES, efficiency_reward
 from wmrmoe_ray.core.protocols import LatentActor, LatentDynamics, State, expand_state
 from wmrmoe_ray.core.router import (
@@ -150,10 +150,12 @@ class PlannerConfig:
     # "Correlated noise")
     noise_correlation: float = 0.0
     # how the imagination steps are computed (the same plans either way, to float32 rounding;
-    # docs/PLANNER.md "Kernels"): "fused" packs the RSSM's step (core/imagination.py), "compiled"
-    # also runs it through torch.compile, "reference" steps through the LatentDynamics protocol
-    # (also the path of any dynamics that is not an RSSMWorldModel)
-    kernel: Literal["fused", "compiled", "reference"] = "fused"
+    # docs/PLANNER.md "Kernels"): "native" (default) is the packed RSSM step with its elementwise
+    # work in C (core/native_step.py; the fused step where no C compiler or no AVX2 is there, or
+    # on a GPU), "fused" the packed step in torch alone (core/imagination.py), "compiled" that
+    # through torch.compile, "reference" steps through the LatentDynamics protocol (also the
+    # path of any dynamics that is not an RSSMWorldModel)
+    kernel: Literal["fused", "native", "compiled", "reference"] = "native"
 
     def validate(self) -> None:
         check_range("planner.horizon", self.horizon, 1, 200)
@@ -198,9 +200,10 @@ class PlannerConfig:
                 ">= 0 (w_a, w_s), e.g. [0.2, 1.0] (the env's reward.w_a, reward.w_s)."
             )
         self._validate_rescore()
-        if self.kernel not in ("fused", "compiled", "reference"):
+        if self.kernel not in ("fused", "native", "compiled", "reference"):
             raise ConfigError(
-                f"planner.kernel={self.kernel!r}; choose 'fused' (default), 'compiled' or 'reference'."
+                f"planner.kernel={self.kernel!r}; choose 'native' (default), 'fused', 'compiled' or "
+                "'reference'."
             )
         if not (self.use_rl_expert or self.use_memory_expert or self.use_rule_expert):
             raise ConfigError(
@@ -791,7 +794,7 @@ def plan(
     H, A, N, E, M = cfg.horizon, cfg.action_dim, cfg.candidates, cfg.elites, cfg.n_components
     dev = feat0.device
     enabled = cfg.enabled(dev)
-    kernel = None if cfg.kernel == "reference" else packed(dynamics, compiled=cfg.kernel == "compiled")
+    kernel = kernel_for(dynamics, cfg.kernel)
     roll = _Roll(dynamics, state, cfg, generator, obs, critic, lagrange_lambda, prev_action, kernel)
 
     # Stage I: router weights -> candidate split
