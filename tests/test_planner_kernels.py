@@ -216,7 +216,7 @@ def test_native_kernel_falls_back_to_the_fused_step_where_it_cannot_run(monkeypa
     """No C compiler: a warning naming the cause, and the fused step's plans."""
     from wmrmoe_ray.core import imagination, native_step
 
-    native_step.native_lib.cache_clear()
+    native_step._build.cache_clear()
     imagination._warn_once.cache_clear()
     monkeypatch.setenv("WMRMOE_NATIVE_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
@@ -226,7 +226,7 @@ def test_native_kernel_falls_back_to_the_fused_step_where_it_cannot_run(monkeypa
             new = _decisions(cfg, parts, obs, state, "native", n=2)
         _assert_same(_decisions(cfg, parts, obs, state, "fused", n=2), new)
     finally:
-        native_step.native_lib.cache_clear()
+        native_step._build.cache_clear()
 
 
 def test_a_resume_may_change_the_kernel_but_not_the_method():
@@ -239,3 +239,22 @@ def test_a_resume_may_change_the_kernel_but_not_the_method():
     assert native != fused and _identity(native) == _identity(fused)
     assert _identity(other) != _identity(fused)
     assert fused["planner"]["kernel"] == "fused"  # the comparison does not change what it compares
+
+
+def test_the_c_step_is_built_once_into_its_cache_and_old_builds_are_removed(monkeypatch, tmp_path):
+    from wmrmoe_ray.core import native_step
+
+    _native_or_skip()
+    monkeypatch.setenv("WMRMOE_NATIVE_CACHE", str(tmp_path))
+    (tmp_path / "step-0000000000000000.so").write_bytes(b"an earlier source's build")
+    native_step._build.cache_clear()
+    try:
+        native_step.native_lib()
+        built = sorted(p.name for p in tmp_path.iterdir())
+        assert len(built) == 1 and built[0].startswith("step-") and built[0] != "step-0000000000000000.so"
+        mtime = (tmp_path / built[0]).stat().st_mtime_ns
+        native_step._build.cache_clear()
+        native_step.native_lib()  # a second process: loads, does not rebuild
+        assert (tmp_path / built[0]).stat().st_mtime_ns == mtime
+    finally:
+        native_step._build.cache_clear()

@@ -76,18 +76,31 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
 
 
 @functools.lru_cache(maxsize=1)
-def native_lib() -> ctypes.CDLL:
-    """The compiled C step (built on first use); raises :class:`NativeUnavailable` with the reason."""
+def _build() -> ctypes.CDLL | NativeUnavailable:
+    """The compiled C step, or why there is none (cached either way: a process tries once)."""
     if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
-        raise NativeUnavailable(f"the CPU has {torch.backends.cpu.get_cpu_capability()}, not AVX2")
+        return NativeUnavailable(f"the CPU has {torch.backends.cpu.get_cpu_capability()}, not AVX2")
     digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(FLAGS).encode()).hexdigest()[:16]
     path = _cache_dir() / f"step-{digest}.so"
-    if not path.exists():
-        _compile(path)
     try:
+        if not path.exists():
+            _compile(path)
+            for old in path.parent.glob("step-*.so"):  # earlier sources' builds (a loaded one stays mapped)
+                if old != path:
+                    old.unlink(missing_ok=True)
         return _declare(ctypes.CDLL(str(path)))
+    except NativeUnavailable as exc:
+        return exc
     except OSError as exc:
-        raise NativeUnavailable(f"cannot load {path}: {exc}; delete it to rebuild") from None
+        return NativeUnavailable(f"cannot build or load {path}: {exc}; delete it to rebuild")
+
+
+def native_lib() -> ctypes.CDLL:
+    """The compiled C step (built on first use); raises :class:`NativeUnavailable` with the reason."""
+    lib = _build()
+    if isinstance(lib, NativeUnavailable):
+        raise lib
+    return lib
 
 
 def unsupported(weights: StepWeights, spec: StepSpec) -> str | None:
