@@ -26,7 +26,8 @@ ROWS = {
     (1, "t4", 150_067): HERE / "t4" / "0150067",
 }
 for folder in sorted(HERE.glob("t5/*")):  # the third seed's checkpoints, where evaluated
-    ROWS[(2, "t5", int(folder.name))] = folder
+    if folder.is_dir() and folder.name.isdigit():
+        ROWS[(2, "t5", int(folder.name))] = folder
 
 
 def load(folder: Path) -> pd.DataFrame:
