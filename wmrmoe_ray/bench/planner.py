@@ -143,8 +143,7 @@ def run(
     kwargs = dict(
         generator=gen, actor=parts.expert.actor, rule=parts.rule, router=parts.router, lagrange_lambda=0.1
     )
-    reference = against is not None
-    ref_cfg = dataclasses.replace(cfg.planner, kernel=against or "reference")
+    ref_cfg = dataclasses.replace(cfg.planner, kernel=against or cfg.planner.kernel)
 
     def decide(memory: Any, pc: PlannerConfig = cfg.planner) -> PlanResult:
         return plan(parts.world_model, state, obs, pc, memory=memory, **kwargs)  # type: ignore[arg-type]
@@ -161,7 +160,7 @@ def run(
     for _ in range(warmup):
         result = decide(result.memory)
         imagine_floor(parts.world_model, state, cfg.planner, gen)
-        if reference:
+        if against:
             ref_result = decide(ref_result.memory, ref_cfg)
     with FlopCounterMode(display=False) as counter:
         decide(result.memory)
@@ -174,7 +173,7 @@ def run(
     for _ in range(repeats):  # alternating, so that a change in the machine's speed hits all alike
         times.append(timed(lambda: box.__setitem__(0, decide(box[0].memory))))
         floor_times.append(timed(lambda: imagine_floor(parts.world_model, state, cfg.planner, gen)))
-        if reference:
+        if against:
             ref_times.append(timed(lambda: box.__setitem__(1, decide(box[1].memory, ref_cfg))))
     median = statistics.median(times)
     floor = statistics.median(floor_times)
@@ -200,7 +199,7 @@ def run(
         "execute": cfg.planner.execute,
         "feat_dim": parts.world_model.feat_dim,
     }
-    if reference:
+    if against:
         ref_median = statistics.median(ref_times)
         record |= {
             f"{against}_median_ms": round(ref_median * 1e3, 3),

@@ -66,11 +66,11 @@ def _compile(out: Path) -> None:
 
 
 def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
-    lib.ln_act.argtypes = [_P, _I64, _P, _I64, _I64, ctypes.c_int, _P, _P, _F32, ctypes.c_int]
+    lib.ln_silu.argtypes = [_P, _I64, _P, _I64, _I64, ctypes.c_int, _P, _P, _F32]
     lib.gru_gates.argtypes = [_P, _P, _P, _I64, ctypes.c_int, _P, _P, _F32]
     lib.draw_gather.argtypes = [_P, _P, _P, _P, _P, _I64, ctypes.c_int, ctypes.c_int, ctypes.c_int, _F32]
     lib.heads_readout.argtypes = [_P, _P, _I64, _P, _I64, _P, _P, _P, _P, _P, _P, _I64, ctypes.c_int]
-    for f in (lib.ln_act, lib.gru_gates, lib.draw_gather, lib.heads_readout):
+    for f in (lib.ln_silu, lib.gru_gates, lib.draw_gather, lib.heads_readout):
         f.restype = None
     return lib
 
@@ -135,10 +135,8 @@ def _p(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-def _ln_act(lib: ctypes.CDLL, x: torch.Tensor, out: torch.Tensor, ln: tuple, eps: float, silu: bool) -> None:
-    lib.ln_act(
-        _p(x), x.stride(0), _p(out), out.stride(0), x.shape[0], x.shape[1], _p(ln[0]), _p(ln[1]), eps, silu
-    )
+def _ln_silu(lib: ctypes.CDLL, x: torch.Tensor, out: torch.Tensor, ln: tuple, eps: float) -> None:
+    lib.ln_silu(_p(x), x.stride(0), _p(out), out.stride(0), x.shape[0], x.shape[1], _p(ln[0]), _p(ln[1]), eps)
 
 
 def native_step(
@@ -159,7 +157,7 @@ def native_step(
     deter = deter.contiguous()
     cat = torch.empty(R, Hd + D)
     x = torch.addmm(z_in, action, w.in_w_action)
-    _ln_act(lib, x, cat, w.in_ln, spec.eps_in, True)
+    _ln_silu(lib, x, cat, w.in_ln, spec.eps_in)
     cat[:, Hd:].copy_(deter)
     parts = cat @ w.gru_w
     h = torch.empty(R, D)
@@ -167,7 +165,7 @@ def native_step(
     y = h
     for lw, lb, lnw, lnb, eps in w.prior_body:
         y = torch.addmm(lb, y, lw)
-        _ln_act(lib, y, y, (lnw, lnb), eps, True)
+        _ln_silu(lib, y, y, (lnw, lnb), eps)
     logits = torch.addmm(w.prior_out[1], y, w.prior_out[0])
     index = torch.empty(R, spec.groups, dtype=torch.long)
     gathered = torch.empty(R, w.table.shape[1])
@@ -188,7 +186,7 @@ def native_step(
     outs = []
     for i in range(3):
         yi = hh[:, i * k : (i + 1) * k]
-        _ln_act(lib, yi, yi, w.heads_ln[i], spec.eps_heads, True)
+        _ln_silu(lib, yi, yi, w.heads_ln[i], spec.eps_heads)
         outs.append(torch.addmm(w.head_out[i][1], yi, w.head_out[i][0]))
     reward, cost, cont = torch.empty(R), torch.empty(R), torch.empty(R)
     rl, cl, kl = outs

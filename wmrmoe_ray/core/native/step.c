@@ -74,22 +74,18 @@ static inline float row_sq_dev(const float *x, int n, float m) {
     return s;
 }
 
-/* out[r, :D] = act(LayerNorm(x[r, :D]) * w + b), act = SiLU if silu else identity. x == out allowed. */
-void ln_act(const float *x, int64_t xs, float *out, int64_t os, int64_t R, int D, const float *w,
-            const float *b, float eps, int silu) {
+/* out[r, :D] = SiLU(LayerNorm(x[r, :D]) * w + b). x == out allowed. */
+void ln_silu(const float *x, int64_t xs, float *out, int64_t os, int64_t R, int D, const float *w,
+             const float *b, float eps) {
     for (int64_t r = 0; r < R; r++) {
         const float *xr = x + r * xs;
         float *o = out + r * os;
         float m = row_sum(xr, D) / (float)D;
         float v = row_sq_dev(xr, D, m) / (float)D;
         float inv = 1.0f / __builtin_sqrtf(v + eps);
-        if (silu) {
-            for (int d = 0; d < D; d++) {
-                float y = (xr[d] - m) * inv * w[d] + b[d];
-                o[d] = y / (1.0f + exp_poly(-y));
-            }
-        } else {
-            for (int d = 0; d < D; d++) o[d] = (xr[d] - m) * inv * w[d] + b[d];
+        for (int d = 0; d < D; d++) {
+            float y = (xr[d] - m) * inv * w[d] + b[d];
+            o[d] = y / (1.0f + exp_poly(-y));
         }
     }
 }
