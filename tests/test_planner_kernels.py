@@ -258,3 +258,25 @@ def test_the_c_step_is_built_once_into_its_cache_and_old_builds_are_removed(monk
         assert (tmp_path / built[0]).stat().st_mtime_ns == mtime
     finally:
         native_step._build.cache_clear()
+
+
+def test_an_evaluation_plans_with_the_default_kernel_whatever_the_checkpoint_was_trained_with(tmp_path):
+    """The saved ``planner.kernel`` is an execution setting: evaluation takes this version's default
+    (unless a policy option names one), and the rest of the saved planner is kept."""
+    from wmrmoe_ray.envs.config import CMDPConfig
+    from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy
+    from wmrmoe_ray.rllib.policy_file import save_policy
+
+    cfg = MethodConfig.from_preset("debug", {"planner": {"kernel": "reference", "cost_budget": 0.3}})
+    parts = build_parts(cfg)
+    state = {"lagrange_lambda": torch.tensor(0.0)}
+    for name in ("world_model", "expert", "router"):
+        state.update({f"{name}.{k}": v for k, v in getattr(parts, name).state_dict().items()})
+    env = {"vehicles_count": 6, "duration": 2.0}
+    save_policy(str(tmp_path), state, cfg.to_dict(), env)
+    env_cfg = CMDPConfig.from_dict({**env, "density": "medium"})
+    loaded = CheckpointBatchPolicy(str(tmp_path), env_cfg, {}).cfg.planner
+    assert loaded.kernel == MethodConfig.from_preset("debug").planner.kernel != "reference"
+    assert loaded.cost_budget == 0.3  # what the run planned with otherwise stays
+    chosen = CheckpointBatchPolicy(str(tmp_path), env_cfg, {"planner": {"kernel": "fused"}}).cfg.planner
+    assert chosen.kernel == "fused"

@@ -282,17 +282,12 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
     return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt, "resume_from": resume_from}
 
 
-# settings of how a run computes, not of what it learns: a resume may change them
-EXECUTION_KEYS = (("planner", "kernel"),)  # the same plans to float32 rounding (docs/PLANNER.md "Kernels")
-
-
 def _identity(method: dict[str, Any]) -> dict[str, Any]:
-    """``method`` without :data:`EXECUTION_KEYS`: what must match for ``--resume``."""
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in method.items()}
-    for section, key in EXECUTION_KEYS:
-        if isinstance(out.get(section), dict):
-            out[section].pop(key, None)
-    return out
+    """``method`` without the execution settings (``core.config.EXECUTION_KEYS``): what must match
+    for ``--resume``."""
+    from wmrmoe_ray.core.config import without_execution_keys
+
+    return without_execution_keys(method)
 
 
 PREVIOUS_SUFFIX = ".prev"  # the checkpoint before the newest (save_checkpoint keeps two)

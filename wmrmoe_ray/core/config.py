@@ -219,6 +219,20 @@ class MethodConfig:
         return MethodConfig.from_dict(deep_merge(self.to_dict(), changes))
 
 
+# settings of how the method computes, not of what it learns or plans: a resume may change them, and
+# an evaluation takes this version's defaults for them over a checkpoint's saved values
+EXECUTION_KEYS = (("planner", "kernel"),)  # the same plans to float32 rounding (docs/PLANNER.md "Kernels")
+
+
+def without_execution_keys(method: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of the nested config ``method`` without :data:`EXECUTION_KEYS`."""
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in method.items()}
+    for section, key in EXECUTION_KEYS:
+        if isinstance(out.get(section), dict):
+            out[section].pop(key, None)
+    return out
+
+
 class MethodParts(NamedTuple):
     """The trainable and fixed parts built from a :class:`MethodConfig` (random weights)."""
 

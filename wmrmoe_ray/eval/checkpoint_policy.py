@@ -42,15 +42,17 @@ def build_agent(
     ``planner``, ``rule`` and ``safety`` override the checkpoint's planner, rule-expert and rule
     safety layer settings (strictly validated): none has weights, so the horizon, budget ``d_H``,
     candidates, the rule expert's IDM/MOBIL parameters, or whether the safety layer acts may
-    differ from training's. ``world_model`` may set only :data:`WORLD_MODEL_EVAL_KEYS` (how the
-    trained heads are read, e.g. ``cost_unweight``). A checkpoint saved before the safety layer
-    left the planner is migrated (:meth:`MethodConfig.from_saved`).
+    differ from training's; the execution settings (``core.config.EXECUTION_KEYS``: the planner's
+    kernel) are this version's defaults unless ``planner`` sets them. ``world_model`` may set only
+    :data:`WORLD_MODEL_EVAL_KEYS` (how the trained heads are read, e.g. ``cost_unweight``). A
+    checkpoint saved before the safety layer left the planner is migrated (:meth:`MethodConfig.from_saved`).
     """
     from wmrmoe_ray.core.agent import Agent
-    from wmrmoe_ray.core.config import MethodConfig, build_parts
+    from wmrmoe_ray.core.config import MethodConfig, build_parts, without_execution_keys
     from wmrmoe_ray.core.safety import migrate_saved
 
-    method = migrate_saved(dict(payload["method"]))
+    # how the plans are computed (planner.kernel) is this version's default, not the saved run's
+    method = without_execution_keys(migrate_saved(dict(payload["method"])))
     bad = sorted(set(world_model or {}) - set(WORLD_MODEL_EVAL_KEYS))
     if bad:
         raise ValueError(

@@ -95,7 +95,7 @@ def proposal_table(
 ) -> list[dict[str, Any]]:  # fmt: skip
     """One row per variant: states, mean R, mean C, share within d_H (and the actor's std)."""
     from wmrmoe_ray.core.experts import RL, RULE
-    from wmrmoe_ray.core.imagination import packed
+    from wmrmoe_ray.core.imagination import kernel_for
     from wmrmoe_ray.core.planner import _rollout, plan
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy
@@ -106,7 +106,7 @@ def proposal_table(
     agent, pc, lam = policy.agent, policy.agent.cfg.planner, policy.lagrange_lambda
     wm, actor = agent.parts.world_model, agent.parts.expert.actor
     states = collect_states(policy, env_cfg, eval_seeds(episodes, seed_bank), stride)
-    kernel = packed(wm)
+    kernel = kernel_for(wm, pc.kernel)
     gen = torch.Generator().manual_seed(seed)
     N, H, A = candidates, pc.horizon, pc.action_dim
     variants: dict[str, Any] = {
@@ -213,7 +213,7 @@ def weave_check(
     horizon of steering alternating +-amp (acceleration 0) is rolled out in the model (16 latent
     samples) and executed in the env; one row per amplitude: predicted and realised mean R and C,
     and the realised episodes that ended (collision or departure) within the horizon."""
-    from wmrmoe_ray.core.imagination import packed
+    from wmrmoe_ray.core.imagination import kernel_for
     from wmrmoe_ray.core.planner import _rollout
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.envs.highway_cmdp import HighwayCMDPEnv
@@ -223,7 +223,7 @@ def weave_check(
     env_cfg = CMDPConfig.from_dict({**(env or {}), "density": density})
     agent = CheckpointBatchPolicy(policy_dir, env_cfg, {}).agent
     wm, pc, rule = agent.parts.world_model, agent.cfg.planner, agent.parts.rule
-    H, kernel, gen = pc.horizon, packed(wm), torch.Generator().manual_seed(0)
+    H, kernel, gen = pc.horizon, kernel_for(wm, pc.kernel), torch.Generator().manual_seed(0)
     sums = {amp: {"R": [], "C": [], "R_env": [], "C_env": [], "ended": 0} for amp in WEAVES}
     for seed in eval_seeds(episodes, seed_bank):
         for amp in WEAVES:
