@@ -55,15 +55,16 @@ def make_obs(layout, ego_y=4.0, ego_v=25.0, heading=0.0, neighbours=(), progress
     return norm.astype(np.float32)
 
 
-def write_debug_checkpoint(directory, lagrange_lambda, env_config):
-    """A ``wmrmoe_policy.pt`` of freshly initialised debug-preset parts (seeded) in ``directory``."""
+def write_debug_checkpoint(directory, lagrange_lambda, env_config, method_overrides=None):
+    """A ``wmrmoe_policy.pt`` of freshly initialised debug-preset parts (seeded) in ``directory``,
+    saved with the debug preset's config and ``method_overrides`` merged in."""
     import torch
 
     from wmrmoe_ray.core.config import MethodConfig, build_parts
     from wmrmoe_ray.rllib.policy_file import save_policy
 
     torch.manual_seed(0)
-    cfg = MethodConfig.from_preset("debug")
+    cfg = MethodConfig.from_preset("debug", method_overrides)
     parts = build_parts(cfg)
     state = {"lagrange_lambda": torch.tensor(lagrange_lambda)}
     for name in ("world_model", "expert", "router"):

@@ -231,7 +231,7 @@ def test_native_kernel_falls_back_to_the_fused_step_where_it_cannot_run(monkeypa
 
 def test_a_resume_may_change_the_kernel_but_not_the_method():
     """``--resume`` compares the saved method without ``planner.kernel`` (same plans either way)."""
-    from wmrmoe_ray.training import _identity
+    from wmrmoe_ray.core.config import without_execution_keys as _identity
 
     native = MethodConfig.from_preset("cpu").to_dict()
     fused = MethodConfig.from_preset("cpu", {"planner": {"kernel": "fused"}}).to_dict()
@@ -265,15 +265,11 @@ def test_an_evaluation_plans_with_the_default_kernel_whatever_the_checkpoint_was
     (unless a policy option names one), and the rest of the saved planner is kept."""
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.eval.checkpoint_policy import CheckpointBatchPolicy
-    from wmrmoe_ray.rllib.policy_file import save_policy
 
-    cfg = MethodConfig.from_preset("debug", {"planner": {"kernel": "reference", "cost_budget": 0.3}})
-    parts = build_parts(cfg)
-    state = {"lagrange_lambda": torch.tensor(0.0)}
-    for name in ("world_model", "expert", "router"):
-        state.update({f"{name}.{k}": v for k, v in getattr(parts, name).state_dict().items()})
+    from .conftest import write_debug_checkpoint
+
     env = {"vehicles_count": 6, "duration": 2.0}
-    save_policy(str(tmp_path), state, cfg.to_dict(), env)
+    write_debug_checkpoint(tmp_path, 0.0, env, {"planner": {"kernel": "reference", "cost_budget": 0.3}})
     env_cfg = CMDPConfig.from_dict({**env, "density": "medium"})
     loaded = CheckpointBatchPolicy(str(tmp_path), env_cfg, {}).cfg.planner
     assert loaded.kernel == MethodConfig.from_preset("debug").planner.kernel != "reference"

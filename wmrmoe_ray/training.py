@@ -195,7 +195,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything; no Ray started."""
     from wmrmoe_ray.cluster import check_address
-    from wmrmoe_ray.core.config import MethodConfig
+    from wmrmoe_ray.core.config import MethodConfig, without_execution_keys
     from wmrmoe_ray.envs.config import CMDPConfig
     from wmrmoe_ray.eval.seeds import check_training_seed
 
@@ -263,7 +263,8 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         else:
             saved_method = saved["method"]
-        if _identity(saved_method) != _identity(method.to_dict()) or saved["env_config"] != env_cfg.to_dict():
+        same = without_execution_keys  # the kernel may change on resume (the same plans)
+        if same(saved_method) != same(method.to_dict()) or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
                 "resume with the same --preset/--method-set/--env-set, or start a new --out."
@@ -280,14 +281,6 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError("--learner-device cuda: this machine has no CUDA GPU; use --learner-device cpu.")
     check_address(args.address)
     return {"method": method, "env_cfg": env_cfg, "out": out, "ckpt": ckpt, "resume_from": resume_from}
-
-
-def _identity(method: dict[str, Any]) -> dict[str, Any]:
-    """``method`` without the execution settings (``core.config.EXECUTION_KEYS``): what must match
-    for ``--resume``."""
-    from wmrmoe_ray.core.config import without_execution_keys
-
-    return without_execution_keys(method)
 
 
 PREVIOUS_SUFFIX = ".prev"  # the checkpoint before the newest (save_checkpoint keeps two)
