@@ -9,6 +9,12 @@ ATD as mean and std over episodes) and ``run.json`` (the policy, the episodes pe
 seed bank, versions), and optionally ``result.json`` (``label``: the row's name, ``how``: the
 commands that made it). The README's headline table is this command's output over the directories
 under ``results/`` that its marker names; ``tests/test_readme_table.py`` checks that they agree.
+
+A ``DIR`` may also be several evaluation directories joined by ``+`` (``results/a+results/b``), one
+per training seed of the same policy on the same episodes: one row, each metric as the mean ± std
+(population, as the sweep tables) over the directories' per-seed means. So a table over seeds can
+be built from runs made and saved one at a time, in different sittings. The row's name is the
+first directory's ``result.json`` ``group`` (or its label).
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from wmrmoe_ray.report.summary import paper_table
 
@@ -82,15 +90,49 @@ def read_sweep(path: Path) -> list[tuple[str, dict[str, Any]]]:
     return out
 
 
+def read_group(paths: Sequence[Path]) -> tuple[str, dict[str, Any]]:
+    """One ``(label, summary)`` over evaluation directories of one policy on several training seeds:
+    per density (those all of them hold), SR, AER and AEC as the mean and population std over the
+    directories' means. They must share the episodes per density and the seed bank."""
+    results = [read_result(p) for p in paths]
+    keys = {(run.get("episodes_per_density"), run.get("seed_bank")) for _, run in results}
+    if len(keys) != 1:
+        raise TableError(
+            f"{'+'.join(map(str, paths))}: a group's directories must share the episodes per density "
+            f"and the seed bank (they have {sorted(keys, key=str)}); evaluate every seed alike"
+        )
+    groups = {run.get("result", {}).get("group") for _, run in results}
+    if len(groups) > 1:
+        raise TableError(
+            f"{'+'.join(map(str, paths))}: the directories' result.json name different groups "
+            f"({sorted(map(str, groups))}); join only one policy's seeds"
+        )
+    levels = [lv for lv in results[0][0] if all(lv in s for s, _ in results)]
+    summary = {
+        lv: {
+            m: {"mean": float(np.mean(v)), "std": float(np.std(v))}
+            for m in ("SR", "AER", "AEC")
+            for v in [[s[lv][m]["mean"] for s, _ in results]]
+        }
+        for lv in levels
+    }
+    first = results[0][1]
+    name = first.get("result", {}).get("group") or row_label(first).rsplit(" (", 1)[0]
+    eps, bank = keys.pop()
+    return f"{name} ({len(paths)} seeds, {eps} eps each, bank {bank}, ± over seeds)", summary
+
+
 def results_table(dirs: Sequence[Path]) -> str:
     """The paper's density table (SR, AER, AEC as mean ± std per density) of ``dirs``, in order."""
     rows = []
     for d in dirs:
-        if is_sweep(Path(d)):
+        if not Path(d).exists() and "+" in str(d):
+            rows.append(read_group([Path(p) for p in str(d).split("+")]))
+        elif is_sweep(Path(d)):
             rows += read_sweep(Path(d))
-            continue
-        summary, run = read_result(Path(d))
-        rows.append((row_label(run), summary))
+        else:
+            summary, run = read_result(Path(d))
+            rows.append((row_label(run), summary))
     return paper_table(rows) + "\n"
 
 
@@ -99,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "dirs",
         nargs="+",
-        help="evaluation directories (summary.json + run.json) or sweep directories (wmrmoe tune --out)",
+        help="evaluation directories (summary.json + run.json), sweep directories (wmrmoe tune --out), or "
+        "evaluation directories of one policy's training seeds joined by + (one row over the seeds)",
     )
     a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
