@@ -231,13 +231,13 @@ def test_native_kernel_falls_back_to_the_fused_step_where_it_cannot_run(monkeypa
 
 def test_a_resume_may_change_the_kernel_but_not_the_method():
     """``--resume`` compares the saved method without ``planner.kernel`` (same plans either way)."""
-    from wmrmoe_ray.core.config import without_execution_keys as _identity
+    from wmrmoe_ray.core.config import without_execution_keys
 
     native = MethodConfig.from_preset("cpu").to_dict()
     fused = MethodConfig.from_preset("cpu", {"planner": {"kernel": "fused"}}).to_dict()
     other = MethodConfig.from_preset("cpu", {"planner": {"kernel": "fused", "candidates": 256}}).to_dict()
-    assert native != fused and _identity(native) == _identity(fused)
-    assert _identity(other) != _identity(fused)
+    assert native != fused and without_execution_keys(native) == without_execution_keys(fused)
+    assert without_execution_keys(other) != without_execution_keys(fused)
     assert fused["planner"]["kernel"] == "fused"  # the comparison does not change what it compares
 
 

@@ -263,8 +263,9 @@ def prepare_train(args: argparse.Namespace) -> dict[str, Any]:
             saved_method = MethodConfig.from_saved(saved["method"]).to_dict()  # older layouts migrated
         else:
             saved_method = saved["method"]
-        same = without_execution_keys  # the kernel may change on resume (the same plans)
-        if same(saved_method) != same(method.to_dict()) or saved["env_config"] != env_cfg.to_dict():
+        # the execution settings (the kernel) may change on resume: the same plans either way
+        method_differs = without_execution_keys(saved_method) != without_execution_keys(method.to_dict())
+        if method_differs or saved["env_config"] != env_cfg.to_dict():
             raise UsageError(
                 f"--resume: the method or env config differs from the one saved in {out}/config.json; "
                 "resume with the same --preset/--method-set/--env-set, or start a new --out."

@@ -51,10 +51,15 @@ def read_result(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return summary, run
 
 
+def policy_label(run: dict[str, Any]) -> str:
+    """The row's name: ``result.json``'s label, else the evaluated policy's."""
+    return run.get("result", {}).get("label") or run.get("policy", {}).get("label") or "?"
+
+
 def row_label(run: dict[str, Any]) -> str:
     """The policy's label, its episodes per density and its seed bank: ``IDM-MOBIL (100 eps, bank 0)``."""
-    label = run.get("result", {}).get("label") or run.get("policy", {}).get("label") or "?"
-    return f"{label} ({run.get('episodes_per_density', '?')} eps, bank {run.get('seed_bank', '?')})"
+    eps, bank = run.get("episodes_per_density", "?"), run.get("seed_bank", "?")
+    return f"{policy_label(run)} ({eps} eps, bank {bank})"
 
 
 def is_sweep(path: Path) -> bool:
@@ -108,16 +113,13 @@ def read_group(paths: Sequence[Path]) -> tuple[str, dict[str, Any]]:
             f"({sorted(map(str, groups))}); join only one policy's seeds"
         )
     levels = [lv for lv in results[0][0] if all(lv in s for s, _ in results)]
-    summary = {
-        lv: {
-            m: {"mean": float(np.mean(v)), "std": float(np.std(v))}
-            for m in ("SR", "AER", "AEC")
-            for v in [[s[lv][m]["mean"] for s, _ in results]]
-        }
-        for lv in levels
-    }
+    summary: dict[str, Any] = {lv: {} for lv in levels}
+    for lv in levels:
+        for m in ("SR", "AER", "AEC"):
+            per_seed = [s[lv][m]["mean"] for s, _ in results]
+            summary[lv][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed))}
     first = results[0][1]
-    name = first.get("result", {}).get("group") or row_label(first).rsplit(" (", 1)[0]
+    name = first.get("result", {}).get("group") or policy_label(first)
     eps, bank = keys.pop()
     return f"{name} ({len(paths)} seeds, {eps} eps each, bank {bank}, ± over seeds)", summary
 
