@@ -153,6 +153,28 @@ def test_an_evaluation_may_read_the_cost_head_without_its_unweighting(checkpoint
     assert rec["steps"] >= 1
 
 
+def test_an_evaluation_may_floor_the_cost_by_the_continuation_head(checkpoint):
+    """``world_model.termination_cost=5`` acts on the read-out only: the same weights, a predicted
+    cost of at least 5 (1 - cont) and never below the cost head's own."""
+    import torch
+
+    cfg = env_cfg("medium")
+    base = CheckpointBatchPolicy(checkpoint, cfg, {})
+    floored = CheckpointBatchPolicy(checkpoint, cfg, {"world_model": {"termination_cost": 5.0}})
+    assert base.cfg.world_model.termination_cost == 0.0
+    wm_a, wm_b = base.agent.parts.world_model, floored.agent.parts.world_model
+    assert all(
+        torch.equal(a, b) for a, b in zip(wm_a.state_dict().values(), wm_b.state_dict().values(), strict=True)
+    )
+    feat = torch.randn(64, wm_a.feat_dim)
+    with torch.no_grad():
+        head, low = wm_a.predict(feat), wm_b.predict(feat)
+    assert bool((low.cost >= head.cost - 1e-6).all())
+    assert bool((low.cost >= 5.0 * (1.0 - low.cont) - 1e-6).all())
+    (rec,) = run_episode_group([HighwayCMDPEnv(cfg)], floored, [3])
+    assert rec["steps"] >= 1
+
+
 def test_rule_expert_settings_of_a_checkpoint_can_be_overridden_strictly(checkpoint):
     from wmrmoe_ray.core.strict_config import ConfigError
 

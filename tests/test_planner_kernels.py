@@ -78,8 +78,9 @@ def _assert_same(ref: list[PlanResult], new: list[PlanResult]) -> None:
         torch.testing.assert_close(b.memory.gmm.means, a.memory.gmm.means, rtol=1e-4, atol=1e-5)
 
 
-def test_packed_step_equals_img_step_and_predict():
-    cfg = MethodConfig.from_preset("cpu")
+@pytest.mark.parametrize("termination_cost", [0.0, 5.0])
+def test_packed_step_equals_img_step_and_predict(termination_cost):
+    cfg = MethodConfig.from_preset("cpu", {"world_model": {"termination_cost": termination_cost}})
     torch.manual_seed(0)
     wm = build_parts(cfg).world_model.eval()
     R, G, C = 64, cfg.world_model.stoch_groups, cfg.world_model.stoch_classes
@@ -127,6 +128,7 @@ def test_packed_step_equals_img_step_and_predict():
             2,
         ),
         ("debug", {}, 3),
+        ("debug", {"world_model": {"termination_cost": 5.0}}, 2),  # the cost read-out's floor
         ("debug", {"planner": {"rescore_samples": 4, "rescore_cost": "max"}}, 2),  # the re-scored choice
         ("debug", {"world_model": {"head_layers": 0}, "planner": {"imagine_sample": False}}, 2),
         ("debug", {"world_model": {"head_layers": 2, "unimix": 0.0}, "expert": {"horizon": 3}}, 2),

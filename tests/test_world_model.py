@@ -283,6 +283,22 @@ def test_cost_unweighting_recovers_the_expected_cost():
     assert off._cost_shift is None
 
 
+def test_termination_cost_floors_the_cost_read_out_by_the_continuation_head():
+    """max(c_hat, termination_cost (1 - cont_hat)) where it is on; the cost head alone where off."""
+    feat = torch.randn(64, TINY.feat_dim, generator=torch.Generator().manual_seed(1))
+    base, floored = model(), model(cfg=dataclasses.replace(TINY, termination_cost=5.0))
+    floored.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        cost = base.predict(feat).cost
+    cont = torch.linspace(0.0, 1.0, 64)  # cover the whole range of the head
+    low = floored.floored_cost(cost, cont)
+    torch.testing.assert_close(low, torch.maximum(cost, 5.0 * (1.0 - cont)))
+    assert (low > cost).any() and (low == cost).any()  # the floor binds on some rows only
+    torch.testing.assert_close(base.floored_cost(cost, cont), cost)  # off: unchanged
+    with pytest.raises(ConfigError, match="termination_cost"):
+        dataclasses.replace(TINY, termination_cost=-1.0).validate()
+
+
 # -- open-loop head loss (world_model.open_loop_*) --------------------------------------------------
 OPEN = dataclasses.replace(TINY, seq_len=20, open_loop_horizon=5, open_loop_stride=4)
 

@@ -77,7 +77,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="KEY=VALUE",
         help="policy option, repeatable (e.g. v0=28 for idm-mobil; planner.cost_budget=0.5 or "
         "planner.horizon=15 or rule.kp_lateral=1.0 for a checkpoint: planner and rule-expert settings "
-        "may differ from training's, and world_model.cost_unweight=false reads its cost head as trained)",
+        "may differ from training's; world_model.cost_unweight=false reads its cost head as trained, "
+        "world_model.termination_cost=5 floors the cost by the continuation head)",
     )
     p.add_argument(
         "--safety-layer",

@@ -243,11 +243,16 @@ class PackedRSSM:
     ) -> ImagStep:
         u = self.draw(deter.shape[0], generator, sample)
         if self.native:
-            return native_step(self.weights, self.spec, self.heads_w, deter, z_in, action, u)
-        if not self.compiled:
-            return fused_step(self.weights, self.spec, deter, z_in, action, u)
-        # one memory layout per row count: a compiled graph is specialised on its inputs' strides
-        return _compiled_step()(self.weights, self.spec, deter, z_in.contiguous(), action.contiguous(), u)
+            out = native_step(self.weights, self.spec, self.heads_w, deter, z_in, action, u)
+        elif not self.compiled:
+            out = fused_step(self.weights, self.spec, deter, z_in, action, u)
+        else:
+            # one memory layout per row count: a compiled graph is specialised on its inputs' strides
+            c_in, a_in = z_in.contiguous(), action.contiguous()
+            out = _compiled_step()(self.weights, self.spec, deter, c_in, a_in, u)
+        if self.model.cfg.termination_cost > 0.0:
+            out = out._replace(cost=self.model.floored_cost(out.cost, out.cont))
+        return out
 
     def features(self, deter: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``[h, one_hot(z)]`` (R, F), as :meth:`RSSMWorldModel.features`."""

@@ -91,6 +91,10 @@ class WorldModelConfig:
     cost_pos_weight: float = 10.0  # u: cost-loss multiplier on steps with cost >= threshold
     cost_pos_threshold: float = 1.0  # [cost units] SafeDreamer: cost >= 1
     cost_unweight: bool = True  # predict() undoes the up-weighting (calibrated expected cost)
+    # the cost read-out's floor from the continuation head: max(c_hat, termination_cost (1 - cont_hat)).
+    # Every termination of the CMDP (a collision or a road departure) costs 5, so a step's expected
+    # cost is at least 5 P(it ends the episode); 0 = off (the cost head alone). docs/WORLD_MODEL.md
+    termination_cost: float = 0.0
     lr: float = 3e-4  # Adam learning rate (DreamerV3: 1e-4 at large sizes; small models take more)
     eps: float = 1e-8  # Adam epsilon
     grad_clip: float = 100.0  # global gradient-norm clip
@@ -130,6 +134,7 @@ class WorldModelConfig:
         ):
             check_range(f"world_model.{name}", getattr(self, name), 0.0)
         check_range("world_model.cost_pos_weight", self.cost_pos_weight, 1.0)
+        check_range("world_model.termination_cost", self.termination_cost, 0.0, self.cost_max)
         check_range("world_model.lr", self.lr, 0.0, 1.0, lo_open=True)
         check_range("world_model.eps", self.eps, 0.0, lo_open=True)
         check_range("world_model.grad_clip", self.grad_clip, 0.0, lo_open=True)
@@ -295,7 +300,14 @@ class RSSMWorldModel(nn.Module):
         """:meth:`predict` from the heads' outputs (the loss reuses those of its own head calls)."""
         reward = self.reward_bins.mean(reward_logits)
         cost = self.cost_bins.mean(cost_logits, self._cost_shift)
-        return Prediction(reward=reward, cost=cost, cont=torch.sigmoid(cont_logit))
+        cont = torch.sigmoid(cont_logit)
+        return Prediction(reward=reward, cost=self.floored_cost(cost, cont), cont=cont)
+
+    def floored_cost(self, cost: torch.Tensor, cont: torch.Tensor) -> torch.Tensor:
+        """The cost head's expectation with ``termination_cost``'s floor (identity when it is 0):
+        ``max(c_hat, termination_cost * (1 - cont_hat))``. Packed planning steps apply it too."""
+        tc = self.cfg.termination_cost
+        return cost if tc <= 0.0 else torch.maximum(cost, tc * (1.0 - cont))
 
     def decode(self, feat: torch.Tensor) -> torch.Tensor:
         out = symexp(self.decoder(feat))

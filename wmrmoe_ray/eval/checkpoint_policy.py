@@ -27,7 +27,7 @@ from wmrmoe_ray.rllib.policy_file import (
 )
 
 # world-model keys an evaluation may change: they act on the predictions, not on any weight
-WORLD_MODEL_EVAL_KEYS = ("cost_unweight",)
+WORLD_MODEL_EVAL_KEYS = ("cost_unweight", "termination_cost")
 
 
 def build_agent(
