@@ -286,7 +286,7 @@ def test_report_table_gives_a_sweeps_cells_over_training_seeds(tmp_path, capsys)
 
 
 # -- safedreamer -------------------------------------------------------------------------------
-def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_the_actor_only(tmp_path):
+def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_a_share_of_actor_plans(tmp_path):
     import argparse
 
     from wmrmoe_ray.training import add_parser, prepare_train
@@ -298,7 +298,10 @@ def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_the_actor_only
     )
     planner = prepare_train(args)["method"].planner
     assert planner.plain_cem and planner.use_rl_expert and planner.uniform_router
-    assert not planner.use_memory_expert and not planner.use_rule_expert
+    # the CEM's own Gaussian (the memory expert, one component) draws 95 % of the candidates, the
+    # Lagrangian actor 5 % (SafeDreamer's mixture_coef); no rule expert
+    assert planner.use_memory_expert and not planner.use_rule_expert
+    assert tuple(planner.fixed_weights) == (0.05, 0.95, 0.0)
     assert prepare_train(args)["method"].training.prefill_policy == "random"
 
     out = tmp_path / "sd"
@@ -314,7 +317,8 @@ def test_safedreamer_is_the_methods_planner_with_one_gaussian_and_the_actor_only
     )
     assert ev.returncode == 0, ev.stderr[-3000:]
     record = pq.read_table(tmp_path / "ev" / "episodes.parquet").to_pylist()[0]
-    assert record["policy"] == "safedreamer:sd" and record["policy_w_rl"] == pytest.approx(1.0)
+    assert record["policy"] == "safedreamer:sd"
+    assert record["policy_w_rl"] == pytest.approx(0.05) and record["policy_w_memory"] == pytest.approx(0.95)
 
 
 # -- cvpo --------------------------------------------------------------------------------------

@@ -363,6 +363,29 @@ def test_uniform_router_ablation_and_learned_router():
     assert bool((tr.budget.sum(-1) == 256).all())
 
 
+def test_fixed_weights_split_the_candidates_in_place_of_the_router():
+    from wmrmoe_ray.core.strict_config import ConfigError
+
+    dyn = PointDynamics(_target([0.2, 0.1]))
+    obs = torch.from_numpy(make_obs(DEFAULT_LAYOUT, ego_y=4.0))[None].repeat(2, 1)
+    kw = dict(batch=2, obs=obs, actor=FixedActor([0.5, 0.0]))
+    # SafeDreamer's split: 5 % actor plans, 95 % from the CEM Gaussian (the memory expert), no rule
+    cfg = _cfg(use_rl_expert=True, use_rule_expert=False, fixed_weights=(0.05, 0.95, 0.0))
+    tr = _plan(dyn, cfg, **kw).trace
+    assert torch.allclose(tr.router_weights, torch.tensor([[0.05, 0.95, 0.0]]).expand(2, 3))
+    assert tr.budget.tolist() == [[13, 243, 0], [13, 243, 0]]  # of 256 candidates
+    assert int((tr.candidate_expert[0] == RL).sum()) == 13
+    for bad, match in [
+        (dict(fixed_weights=(0.5, 0.5)), "three weights"),
+        (dict(fixed_weights=(-0.1, 1.0, 0.0)), "three weights"),
+        (dict(fixed_weights=(0.2, 0.8, 0.0), uniform_router=False), "uniform_router=true"),
+        (dict(fixed_weights=(0.2, 0.0, 0.8), use_rule_expert=False), "use_rule_expert is false"),
+        (dict(fixed_weights=(0.0, 0.0, 0.0)), "weight > 0"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            _cfg(**{"use_rl_expert": True, "uniform_router": True, **bad}).validate()
+
+
 def test_expert_proposals():
     # RL candidates act from the actor at every imagined step; rule candidates follow N(g(o), std)
     # at the first step (the real observation) and g(decoded observation) after it

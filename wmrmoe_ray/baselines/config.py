@@ -30,15 +30,18 @@ PLANNER_ALGOS = ("wmrmoe", "safedreamer")
 RLLIB_BASELINES = ("sac", "sac-lag", "cvpo", "dreamerv3")  # RLlib's algorithms, with their own configs
 
 # SafeDreamer's OSRP-Lag (Huang et al. 2024) on our world model: a single-Gaussian constrained CEM
-# whose candidates come from the CEM Gaussian and the Lagrangian actor (the RL expert), with the
-# same feasible-elite selection and lowest-cost fallback; no router, no memory (GMM) expert, no
-# rule expert, and a uniform-random prefill (SafeDreamer has no rule policy to start from)
+# whose candidates come from the CEM Gaussian (the previous decision's, shifted; N(0, init_std) at
+# an episode's start: the memory expert with one component) and, at SafeDreamer's planner default
+# mixture_coef 0.05, from the Lagrangian actor (the RL expert), with the same feasible-elite
+# selection and lowest-cost fallback; no router, no rule expert, and a uniform-random prefill
+# (SafeDreamer has no rule policy to start from)
 SAFEDREAMER_OVERLAY: dict[str, dict[str, Any]] = {
     "planner": {
         "plain_cem": True,
-        "use_memory_expert": False,
+        "use_memory_expert": True,
         "use_rule_expert": False,
         "uniform_router": True,
+        "fixed_weights": [0.05, 0.95, 0.0],
     },
     "training": {"prefill_policy": "random"},
 }

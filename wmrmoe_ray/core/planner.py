@@ -126,6 +126,9 @@ class PlannerConfig:
     execute: Literal["best_plan", "top_component"] = "best_plan"  # GMM-CCEM's executed action
     terminal_value: bool = False  # add gamma^H (v_r - lambda v_c) at the horizon (needs critic=)
     uniform_router: bool = False  # ablation "w/o Router": uniform weights over the enabled experts
+    # with uniform_router: fixed expert weights (RL, memory, rule) in place of the uniform ones, e.g.
+    # SafeDreamer's share of actor trajectories among the CEM's samples (docs/BASELINES.md); () = uniform
+    fixed_weights: tuple[float, ...] = ()
     use_rl_expert: bool = True  # ablation "w/o RL Expert" when false
     use_memory_expert: bool = True  # ablation "w/o GMM Expert" when false
     use_rule_expert: bool = True  # ablation "w/o Rule Expert" when false
@@ -210,6 +213,32 @@ class PlannerConfig:
                 "planner: every expert is disabled (use_rl_expert, use_memory_expert, use_rule_expert); "
                 "enable at least one."
             )
+        self._validate_fixed_weights()
+
+    def _validate_fixed_weights(self) -> None:
+        w = tuple(float(v) for v in self.fixed_weights)
+        if not w:
+            return
+        if not self.uniform_router:
+            raise ConfigError(
+                f"planner.fixed_weights={list(w)} replaces the router's weights; set "
+                "planner.uniform_router=true with it, or fixed_weights=[] to keep the router."
+            )
+        if len(w) != 3 or min(w) < 0.0:
+            raise ConfigError(
+                f"planner.fixed_weights={list(w)}: give three weights >= 0 (RL, memory, rule), "
+                "e.g. [0.05, 0.95, 0]."
+            )
+        on = (self.use_rl_expert, self.use_memory_expert, self.use_rule_expert)
+        names = ("use_rl_expert", "use_memory_expert", "use_rule_expert")
+        off = [n for n, v, o in zip(names, w, on, strict=True) if v > 0.0 and not o]
+        if off:
+            raise ConfigError(
+                f"planner.fixed_weights={list(w)} gives weight to a disabled expert ({', '.join(off)} is "
+                "false); set its weight to 0 or enable it."
+            )
+        if sum(v for v, o in zip(w, on, strict=True) if o) <= 0.0:
+            raise ConfigError(f"planner.fixed_weights={list(w)}: give an enabled expert a weight > 0.")
 
     def _validate_rescore(self) -> None:
         check_range("planner.rescore_samples", self.rescore_samples, 0, 1024)
@@ -608,7 +637,7 @@ def _route(
     if memory is not None:
         u_prev = torch.where(memory.valid.to(dev), memory.uncertainty_per_dim.to(dev, dt), u_prev)
     if cfg.uniform_router or router is None:
-        weights = masked_uniform(B, enabled, dt).to(dev)
+        weights = masked_uniform(B, enabled, dt, cfg.fixed_weights).to(dev)
         min_share = 0.0
     else:
         weights = router(feat0, g_summary, u_prev, enabled)

@@ -38,6 +38,7 @@ Distillation (eq. L_gate), per planning step ``t`` from the planner's trace:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -127,9 +128,15 @@ def enabled_mask(
     return torch.tensor([use_rl, use_memory, use_rule], dtype=torch.bool, device=device)
 
 
-def masked_uniform(batch: int, enabled: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Uniform weights over the enabled experts (the ``w/o Router`` ablation), (B, K)."""
-    w = enabled.to(dtype) / enabled.sum()
+def masked_uniform(
+    batch: int, enabled: torch.Tensor, dtype: torch.dtype = torch.float32, fixed: Sequence[float] = ()
+) -> torch.Tensor:
+    """Uniform weights over the enabled experts (the ``w/o Router`` ablation), (B, K); with
+    ``fixed`` (one weight per expert) those weights instead, renormalised over the enabled ones."""
+    w = enabled.to(dtype)
+    if len(fixed):
+        w = w * torch.as_tensor(list(fixed), dtype=dtype, device=enabled.device)
+    w = w / w.sum()
     return w.expand(batch, -1).clone()
 
 
