@@ -214,3 +214,53 @@ def test_a_sweeps_routing_weights_over_training_are_means_and_stds_over_seeds(tm
     assert curves_main([str(sweep), "--bin-steps", "200", "--plot", str(tmp_path / "c.png")]) == 0
     text = (sweep / "curves.md").read_text()
     assert "w_rl" in text and "0.300 ± 0.100" in text
+
+
+def test_groups_of_single_runs_give_one_curve_per_algorithm_over_its_seeds(tmp_path, capsys):
+    """Baseline seeds trained one at a time (`wmrmoe train --algo A --seed S`): `report curves
+    A0+A1 B0` gives each group's per-bin mean ± std over its runs, labelled by the runs' algo."""
+
+    def run(name, algo, aer):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"algo": algo}))
+        cols = results_columns()
+        cols["AER"] = cols["AER"] + aer
+        pq.write_table(pa.table(cols), d / "results.parquet")
+        return str(d)
+
+    a0, a1, b0 = run("sd-0", "safedreamer", 0.0), run("sd-1", "safedreamer", 10.0), run("sac-0", "sac", 0.0)
+    out, plot = tmp_path / "curves.md", tmp_path / "curves.png"
+    argv = [f"{a0}+{a1}", b0, "--bin-steps", "300", "--out", str(out), "--plot", str(plot)]
+    assert curves_main(argv) == 0
+    text = out.read_text()
+    assert "### algo=safedreamer" in text and "### algo=sac" in text
+    # the first bin's AER: 32.5 for sd-0 and 42.5 for sd-1, so 37.5 ± 5.0 over the two seeds
+    assert "| 0-300 | 2 | 75.0 ± 0.0 | 37.5 ± 5.0 | 1.8 ± 0.0 |" in text
+    assert "| 0-300 | 1 | 75.0 ± 0.0 | 32.5 ± 0.0 |" in text
+    assert plot.stat().st_size > 1000
+    # one group mixing two algos is refused with the fix named
+    assert curves_main([f"{a0}+{b0}"]) == 2
+    assert "different algos" in capsys.readouterr().err
+    # a run without its config.json is named
+    (tmp_path / "sac-0" / "config.json").unlink()
+    assert curves_main([a0, b0]) == 2
+    assert "sac-0/config.json" in capsys.readouterr().err
+    # a named group needs no config.json
+    assert curves_main([f"SAC seeds={b0}", "--bin-steps", "300", "--out", str(out)]) == 0
+    assert "### SAC seeds" in out.read_text()
+    # runs of different budgets compared at the shortest one's: iterations past 300 steps left out
+    assert curves_main([f"{a0}+{a1}", "--bin-steps", "300", "--max-env-steps", "300", "--out", str(out)]) == 0
+    assert "| 0-300 | 2 |" in out.read_text() and "300-600" not in out.read_text()
+    assert curves_main([a0, b0, "--max-env-steps", "0"]) == 2
+    assert "--max-env-steps" in capsys.readouterr().err
+
+
+def test_a_fixed_split_of_the_candidates_gets_no_router_panel():
+    """SafeDreamer's planner.fixed_weights reports the same weights every bin: there is no router
+    to draw; weights that move (the method's router) get their panel."""
+    from wmrmoe_ray.report.curves import _routed
+
+    fixed = [{"w_rl": 0.05, "w_memory": 0.95, "w_rule": 0.0} for _ in range(3)]
+    moving = [{"w_rl": w, "w_memory": 1 - w, "w_rule": 0.0} for w in (0.33, 0.1, 0.02)]
+    assert not _routed(fixed) and _routed(moving) and not _routed([{"SR": 1.0}])

@@ -12,7 +12,10 @@ the planner's start against the last ``--check-window`` planned env steps, with 
 Writes ``RUN_DIR/curves.md`` (and the plot when asked) and prints the table. Given a sweep
 directory (``wmrmoe tune --out``), one table per cell (e.g. ``algo=sac``) with each bin's mean ± std
 over the cell's training seeds, from the rows each trial reported to Tune, and a plot with one line
-per cell (the baselines' learning-curve figure).
+per cell (the baselines' learning-curve figure). Given groups of ``wmrmoe train`` directories, each
+one algorithm's training seeds joined by ``+`` (``A0+A1+A2 B0+B1``: seeds trained one at a time
+outside a sweep), the same per group, labelled by its runs' ``algo`` or by ``LABEL=`` before the
+group; ``--out FILE`` writes that table.
 
 ``wmrmoe report compare EVAL_DIR... [--out FILE]``: one table, the paper's layout, of several
 ``wmrmoe eval`` outputs, each recomputed from its ``episodes.parquet`` (same harness, same seeds:
@@ -272,8 +275,64 @@ def sweep_trial_rows(sweep: Path) -> list[tuple[str, int, dict[str, np.ndarray]]
 def sweep_curves(sweep: Path, bin_steps: int) -> dict[str, list[dict[str, float]]]:
     """Per cell: per bin of ``bin_steps`` env steps, each metric's mean and std over the cell's
     training seeds (each seed's bin an episode-weighted mean, :func:`learning_curve`)."""
+    return group_curves([(cell, cols) for cell, _seed, cols in sweep_trial_rows(sweep)], bin_steps)
+
+
+def run_group_rows(groups: Sequence[str]) -> list[tuple[str, dict[str, np.ndarray]]]:
+    """``(group label, columns)`` of every run of every group: ``[LABEL=]DIR+DIR+...``, the
+    ``+``-joined run directories of one algorithm's training seeds (trained one at a time outside a
+    sweep). Without ``LABEL=`` a group is labelled by its runs' ``algo`` (``config.json``), with its
+    first run's name added where two groups train the same algo."""
+    parsed: list[tuple[str | None, list[Path]]] = []
+    for arg in groups:
+        label, sep, rest = arg.partition("=")
+        if not sep or "/" in label:
+            label, rest = "", arg
+        runs = [Path(d) for d in rest.split("+") if d]
+        if not runs:
+            raise ReportError(f"{arg!r}: no run directory; give DIR+DIR or LABEL=DIR+DIR.")
+        parsed.append((label or None, runs))
+    algos = [label or _group_algo(runs) for label, runs in parsed]
+    out = []
+    for (label, runs), algo in zip(parsed, algos, strict=True):
+        if label is None:
+            label = f"algo={algo}" if algos.count(algo) == 1 else f"algo={algo} ({runs[0].name})"
+        out += [(label, _read_parquet(run / "results.parquet")) for run in runs]
+    return out
+
+
+def _group_algo(runs: Sequence[Path]) -> str:
+    names = set()
+    for run in runs:
+        try:
+            names.add(str(json.loads((run / "config.json").read_text()).get("algo", "wmrmoe")))
+        except (OSError, ValueError) as exc:
+            raise ReportError(
+                f"{run}/config.json: not readable ({exc}); give `wmrmoe train --out` directories, "
+                "or name the group: LABEL=DIR+DIR."
+            ) from exc
+    if len(names) != 1:
+        raise ReportError(
+            f"{'+'.join(map(str, runs))}: its runs trained different algos ({sorted(names)}); "
+            "join one algorithm's seeds with '+'."
+        )
+    return names.pop()
+
+
+def _until(cols: dict[str, np.ndarray], max_steps: float) -> dict[str, np.ndarray]:
+    keep = cols["env_steps"].astype(float) <= max_steps
+    return {k: v[keep] for k, v in cols.items()}
+
+
+def group_curves(
+    items: Sequence[tuple[str, dict[str, np.ndarray]]], bin_steps: int
+) -> dict[str, list[dict[str, float]]]:
+    """Per group label of ``items`` (one ``(label, columns)`` per training seed): per bin, each
+    metric's mean and std over the group's seeds."""
+    if bin_steps < 1:
+        raise ReportError(f"--bin-steps must be >= 1 (got {bin_steps}).")
     by_cell: dict[str, list[list[dict[str, float]]]] = {}
-    for cell, _seed, cols in sweep_trial_rows(sweep):
+    for cell, cols in items:
         by_cell.setdefault(cell, []).append(learning_curve(cols, bin_steps))
     out: dict[str, list[dict[str, float]]] = {}
     for cell, curves in by_cell.items():
@@ -320,6 +379,16 @@ def sweep_curves_markdown(curves: dict[str, list[dict[str, float]]]) -> str:
     return "\n".join(out)
 
 
+def _routed(rows: Sequence[dict[str, float]]) -> bool:
+    """Whether a cell's rows hold router weights that move (a fixed split, such as SafeDreamer's
+    ``planner.fixed_weights``, has no router to draw)."""
+    for m in ("w_rl", "w_memory", "w_rule"):
+        v = np.array([r[m] for r in rows if m in r and not math.isnan(r[m])])
+        if len(v) and float(np.ptp(v)) > 1e-6:
+            return True
+    return False
+
+
 def plot_sweep_curves(curves: dict[str, list[dict[str, float]]], path: Path, title: str) -> None:
     """SR, AER and AEC against env steps, one line per cell, shaded ± std over its seeds."""
     import matplotlib
@@ -327,7 +396,7 @@ def plot_sweep_curves(curves: dict[str, list[dict[str, float]]], path: Path, tit
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    routed = [cell for cell, rows in curves.items() if any("w_rl" in r for r in rows)]
+    routed = [cell for cell, rows in curves.items() if _routed(rows)]
     fig, axes = plt.subplots(1, 3 + len(routed), figsize=(14 + 4.6 * len(routed), 3.8), squeeze=False)
     axes = axes[0]
     for k, (cell, rows) in enumerate(curves.items()):
@@ -367,7 +436,21 @@ def plot_sweep_curves(curves: dict[str, list[dict[str, float]]], path: Path, tit
 
 def _curves_main(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(prog="wmrmoe report curves", description=__doc__.split("\n\n")[1])
-    p.add_argument("run", help="the --out directory of `wmrmoe train`, or of `wmrmoe tune` (a sweep)")
+    p.add_argument(
+        "run",
+        nargs="+",
+        help="the --out directory of `wmrmoe train`, or of `wmrmoe tune` (a sweep); or groups of "
+        "`wmrmoe train` directories, each one algorithm's seeds joined by '+', optionally named "
+        "(A0+A1+A2 NAME=B0+B1)",
+    )
+    p.add_argument("--out", help="with groups of runs: also write the markdown table here")
+    p.add_argument(
+        "--max-env-steps",
+        type=float,
+        default=None,
+        help="with groups of runs: leave out iterations past this many env steps (runs trained "
+        "to different budgets compared at the shortest one's)",
+    )
     p.add_argument("--bin-steps", type=int, default=5000, help="env steps per bin (default 5000)")
     p.add_argument("--plot", help="also write a PNG of the three curves here")
     p.add_argument(
@@ -377,7 +460,24 @@ def _curves_main(argv: Sequence[str]) -> int:
         help="env steps of the learning check's two windows (default 20000; 0: no check)",
     )
     a = p.parse_args(argv)
-    run = Path(a.run)
+    named = "=" in a.run[0] and "/" not in a.run[0].partition("=")[0]
+    if len(a.run) > 1 or "+" in a.run[0] or named:  # groups of runs: per group, mean ± std over its seeds
+        if a.max_env_steps is not None and not a.max_env_steps > 0:
+            raise ReportError(f"--max-env-steps must be > 0 (got {a.max_env_steps}).")
+        items = run_group_rows(a.run)
+        if a.max_env_steps is not None:
+            items = [(label, _until(cols, a.max_env_steps)) for label, cols in items]
+        curves = group_curves(items, a.bin_steps)
+        md = sweep_curves_markdown(curves)
+        if a.out:
+            Path(a.out).write_text(
+                f"# Learning curves (mean ± std over training seeds): {' '.join(a.run)}\n\n{md}"
+            )
+        if a.plot:
+            plot_sweep_curves(curves, Path(a.plot), "training episodes per algorithm, ± std over seeds")
+        print(md, end="")
+        return 0
+    run = Path(a.run[0])
     if (run / "sweep.json").is_file():  # a sweep: per cell, mean ± std over its training seeds
         if a.bin_steps < 1:
             raise ReportError(f"--bin-steps must be >= 1 (got {a.bin_steps}).")
