@@ -283,15 +283,10 @@ def run_group_rows(groups: Sequence[str]) -> list[tuple[str, dict[str, np.ndarra
     ``+``-joined run directories of one algorithm's training seeds (trained one at a time outside a
     sweep). Without ``LABEL=`` a group is labelled by its runs' ``algo`` (``config.json``), with its
     first run's name added where two groups train the same algo."""
-    parsed: list[tuple[str | None, list[Path]]] = []
-    for arg in groups:
-        label, sep, rest = arg.partition("=")
-        if not sep or "/" in label:
-            label, rest = "", arg
-        runs = [Path(d) for d in rest.split("+") if d]
+    parsed = [_group_arg(arg) for arg in groups]
+    for arg, (_, runs) in zip(groups, parsed, strict=True):
         if not runs:
             raise ReportError(f"{arg!r}: no run directory; give DIR+DIR or LABEL=DIR+DIR.")
-        parsed.append((label or None, runs))
     algos = [label or _group_algo(runs) for label, runs in parsed]
     out = []
     for (label, runs), algo in zip(parsed, algos, strict=True):
@@ -299,6 +294,15 @@ def run_group_rows(groups: Sequence[str]) -> list[tuple[str, dict[str, np.ndarra
             label = f"algo={algo}" if algos.count(algo) == 1 else f"algo={algo} ({runs[0].name})"
         out += [(label, _read_parquet(run / "results.parquet")) for run in runs]
     return out
+
+
+def _group_arg(arg: str) -> tuple[str | None, list[Path]]:
+    """``[LABEL=]DIR+DIR+...`` as its label (``None`` without one) and its run directories; an
+    ``=`` after a ``/`` belongs to a path, not to a label."""
+    label, sep, rest = arg.partition("=")
+    if not sep or "/" in label:
+        label, rest = "", arg
+    return label or None, [Path(d) for d in rest.split("+") if d]
 
 
 def _group_algo(runs: Sequence[Path]) -> str:
@@ -460,8 +464,9 @@ def _curves_main(argv: Sequence[str]) -> int:
         help="env steps of the learning check's two windows (default 20000; 0: no check)",
     )
     a = p.parse_args(argv)
-    named = "=" in a.run[0] and "/" not in a.run[0].partition("=")[0]
-    if len(a.run) > 1 or "+" in a.run[0] or named:  # groups of runs: per group, mean ± std over its seeds
+    if (
+        len(a.run) > 1 or "+" in a.run[0] or _group_arg(a.run[0])[0] is not None
+    ):  # groups of runs: per group, mean ± std over its seeds
         if a.max_env_steps is not None and not a.max_env_steps > 0:
             raise ReportError(f"--max-env-steps must be > 0 (got {a.max_env_steps}).")
         items = run_group_rows(a.run)
@@ -479,8 +484,6 @@ def _curves_main(argv: Sequence[str]) -> int:
         return 0
     run = Path(a.run[0])
     if (run / "sweep.json").is_file():  # a sweep: per cell, mean ± std over its training seeds
-        if a.bin_steps < 1:
-            raise ReportError(f"--bin-steps must be >= 1 (got {a.bin_steps}).")
         curves = sweep_curves(run, a.bin_steps)
         md = sweep_curves_markdown(curves)
         (run / "curves.md").write_text(f"# Learning curves: {run} (mean ± std over training seeds)\n\n{md}")
