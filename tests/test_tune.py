@@ -13,7 +13,8 @@ CONFIGS = sorted(TUNE_DIR.glob("*.yaml"))
 
 
 def test_there_are_the_five_sweeps():
-    assert {p.stem for p in CONFIGS} >= {"seeds", "horizon", "density_eval", "dh_tuning", "ablations"}
+    names = {"seeds", "horizon", "density_eval", "dh_tuning", "dh_tuning_train", "ablations"}
+    assert {p.stem for p in CONFIGS} >= names
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
@@ -163,7 +164,7 @@ def test_the_dh_search_draws_its_samples_from_its_seed(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(basic_variant, "BasicVariantGenerator", lambda **kw: seen.update(kw) or "gen")
-    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "dh_tuning.yaml")
+    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "dh_tuning_train.yaml")
     assert spec.search is not None and search_algorithm(spec) == "gen"
     assert seen == {"random_state": spec.search.seed}
     assert search_algorithm(load_spec(pathlib.Path(CONFIGS[0]).parent / "seeds.yaml")) is None
@@ -267,3 +268,114 @@ def test_an_unfinished_trial_is_not_evaluated_or_cached(tmp_path, capsys):
     assert evaluate_trials(spec, tmp_path, [trial], workers=1, progress=False) == []
     assert not any((tmp_path / "eval").iterdir())
     assert "stopped at" in capsys.readouterr().err
+
+
+def _eval_sweep_file(tmp_path, checkpoints, extra=""):
+    f = tmp_path / "front.yaml"
+    f.write_text(
+        "name: front\ndescription: d\nsuccess: s\nkind: eval\n"
+        f"checkpoints: [{', '.join(str(c) for c in checkpoints)}]\n"
+        "env: {vehicles_count: 6, duration: 1.0}\n"
+        "search: {param: planner.cost_budget, low: 0.1, high: 3.0, log: true, num_samples: 3, seed: 4}\n"
+        "objective: {metric: AER, density: medium, constraint: {metric: SR, op: '>=', value: 0.0}}\n"
+        "budget: {eval_episodes: 2, densities: [medium], seed_bank: 1}\n" + extra
+    )
+    return f
+
+
+def test_an_eval_search_draws_its_budgets_from_its_seed_and_runs_each_checkpoint_as_a_seed(
+    tmp_path, monkeypatch
+):
+    from wmrmoe_ray.eval import harness
+    from wmrmoe_ray.eval.seeds import eval_seeds
+    from wmrmoe_ray.report.sweep_table import aggregate_cells
+    from wmrmoe_ray.tune.sweep import run_eval_sweep
+
+    from .conftest import write_debug_checkpoint
+
+    env = {"vehicles_count": 6, "duration": 1.0}
+    ckpts = []
+    for i in range(2):
+        (tmp_path / f"c{i}").mkdir()
+        ckpts.append(write_debug_checkpoint(tmp_path / f"c{i}", 1.0, env))
+    spec = load_spec(_eval_sweep_file(tmp_path, ckpts))
+    values = [c["planner.cost_budget"] for c in spec.eval_cells()]
+    assert len(set(values)) == 3 and all(0.1 <= v <= 3.0 for v in values)
+    again = load_spec(_eval_sweep_file(tmp_path, ckpts))
+    assert values == [c["planner.cost_budget"] for c in again.eval_cells()]
+    other = load_spec(_eval_sweep_file(tmp_path, ckpts), overrides={"search": {"seed": 5}})
+    assert values != [c["planner.cost_budget"] for c in other.eval_cells()]
+
+    calls = []
+
+    def fake_run_tasks(policy, tasks, workers, progress=True, batch=1, *, done=None, on_job=None):
+        calls.append((policy.path, dict(policy.options), [t.seed for t in tasks], dict(done or {})))
+        recs = []
+        for t in tasks:
+            rec = {"seed": t.seed, "return": policy.options["planner"]["cost_budget"], "cost": 0.0}
+            rec |= {"success": 1.0, "mean_speed": 20.0, "distance": 1.0, "density_level": "medium"}
+            on_job(f"job{t.seed}", [rec])
+            recs.append(rec)
+        if len(calls) == 4:  # the sweep is stopped in its fourth (checkpoint, cell) run
+            raise KeyboardInterrupt
+        return recs
+
+    monkeypatch.setattr(harness, "run_tasks", fake_run_tasks)
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        run_eval_sweep(spec, out, workers=1, progress=False)
+    assert [c[1]["planner"]["cost_budget"] for c in calls] == [values[0], values[0], values[1], values[1]]
+    assert [c[0] for c in calls] == [str(ckpts[0]), str(ckpts[1])] * 2
+    assert all(c[2] == eval_seeds(2, 1) for c in calls)  # the validation bank, not the test bank
+    calls.clear()
+    records = run_eval_sweep(spec, out, workers=1, progress=False)  # run again: only what is missing
+    assert len(calls) == 3 and len(calls[0][3]) == 2  # the stopped run's finished jobs are not run again
+    rows = aggregate_cells(records)
+    assert len(rows) == 3 and all(r["n_seeds"] == 2 and r["episodes"] == 4 for r in rows)
+    assert sorted(r["AER_mean"] for r in rows) == pytest.approx(sorted(values))
+
+
+def test_an_eval_sweep_refuses_training_keys_and_a_choice_on_the_test_bank(tmp_path):
+    from .conftest import write_debug_checkpoint
+
+    (tmp_path / "c").mkdir()
+    ckpt = write_debug_checkpoint(tmp_path / "c", 1.0, {"vehicles_count": 6, "duration": 1.0})
+    f = _eval_sweep_file(tmp_path, [ckpt])
+    with pytest.raises(ConfigError, match=r"budget\.seed_bank is 0, the test bank"):
+        load_spec(f, overrides={"budget": {"seed_bank": 0}})
+    with pytest.raises(ConfigError, match="fixed by training"):
+        load_spec(f, overrides={"grid": {"training.seed": [0, 1]}})
+    with pytest.raises(ConfigError, match="fixed by training"):
+        load_spec(f, overrides={"grid": {"ablation": ["full"]}})
+    with pytest.raises(ConfigError, match=r"budget\.seed_bank"):
+        load_spec(f, overrides={"budget": {"seed_bank": -1}})
+
+
+def test_an_eval_sweep_runs_end_to_end_and_names_its_best_budget(tmp_path, capsys):
+    import json
+
+    from wmrmoe_ray.cli.main import main
+
+    from .conftest import write_debug_checkpoint
+
+    (tmp_path / "c").mkdir()
+    ckpt = write_debug_checkpoint(tmp_path / "c", 1.0, {"vehicles_count": 6, "duration": 1.0})
+    f = _eval_sweep_file(tmp_path, [ckpt], "smoke: {budget: {eval_episodes: 1}, search: {num_samples: 1}}\n")
+    out = tmp_path / "out"
+    args = ["tune", str(f), "--smoke", "--out", str(out), "--workers", "1", "--no-progress"]
+    assert main(args) == 0
+    meta = json.loads((out / "sweep.json").read_text())
+    assert len(meta["best"]["front"]) == 1 and meta["best"]["best_cell"].startswith("planner.cost_budget=")
+    assert "1 evaluation(s) of 1 checkpoint(s)" in capsys.readouterr().err
+    assert main(args) == 2 and "--resume" in capsys.readouterr().err  # never silently rerun
+    # the front, rebuilt from the sweep's outputs alone
+    png = tmp_path / "front.png"
+    assert main(["report", "front", str(out), "--plot", str(png)]) == 0
+    table = capsys.readouterr().out
+    assert png.stat().st_size > 1000 and "| best |" in table
+    assert f"| {meta['best']['best_cell']} | 1 | 1 |" in table
+    assert main(["report", "front", str(tmp_path / "nowhere")]) == 2
+    assert "finished `wmrmoe tune` run" in capsys.readouterr().err
+    bad = _eval_sweep_file(tmp_path, [ckpt], "grid: {planner.horizn: [3]}\n")
+    assert main(["tune", str(bad), "--out", str(tmp_path / "o2")]) == 2
+    assert "horizn" in capsys.readouterr().err

@@ -1,7 +1,9 @@
 name: horizon
 description: >
   The paper's horizon ablation (Sec. V-C, Fig. "Learning dynamics under different planning
-  horizons"): the GMM-CCEM planning horizon H in {5, 10, 15, 20}, three seeds each.
+  horizons"): the GMM-CCEM planning horizon H in {5, 10, 15, 20}, two training seeds each at the
+  main command's budget and runners (110 000 env steps, 2 runners x 4 envs; the paper trains 3e5
+  steps: --spec-set budget.stop_env_steps=300000), 100 episodes of the test bank at medium density.
 success: >
   Paper: H = 15 reaches the highest reward and a success rate near 1.0; H = 5 and 10 plateau
   early; H = 20 oscillates. Check: the H = 15 cell has the highest AER at medium density and an
@@ -9,9 +11,10 @@ success: >
 preset: cpu
 grid:
   planner.horizon: [5, 10, 15, 20]
-  training.seed: [0, 1, 2]
+  training.seed: [0, 1]
+runners: {num_env_runners: 2, num_envs_per_runner: 4}
 budget:
-  stop_env_steps: 300000
+  stop_env_steps: 110000
   eval_episodes: 100
   densities: [medium]
   checkpoint_every: 20
@@ -24,4 +27,4 @@ smoke:
     planner.horizon: [2, 4]
     training.seed: [0]
   budget: {stop_env_steps: 60, eval_episodes: 2, densities: [medium], checkpoint_every: 2}
-  runners: {rollout_fragment_length: 20}
+  runners: {num_env_runners: 1, num_envs_per_runner: 1, rollout_fragment_length: 20}

@@ -8,7 +8,6 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 from wmrmoe_ray.cli.common import (
@@ -191,27 +190,16 @@ PARTIAL_FILE = "episodes.partial.jsonl"  # finished jobs' records, one JSON line
 PARTIAL_IDENTITY = "episodes.partial.json"  # what the partial records are of (--resume compares it)
 
 
-def _read_partial(path: Path) -> dict[str, list[dict[str, Any]]]:
-    """Job key -> records of an interrupted evaluation; a torn last line (a crash mid-write) is
-    dropped, so that job runs again."""
-    done: dict[str, list[dict[str, Any]]] = {}
-    for line in path.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        done[entry["job"]] = entry["records"]
-    return done
-
-
-def _json_value(value: Any) -> Any:
-    return value.item() if hasattr(value, "item") else str(value)
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
     from wmrmoe_ray.cluster import init_ray
     from wmrmoe_ray.eval.harness import make_tasks, run_tasks
-    from wmrmoe_ray.eval.outputs import write_json, write_parquet, write_text
+    from wmrmoe_ray.eval.outputs import (
+        append_partial_job,
+        read_partial_jobs,
+        write_json,
+        write_parquet,
+        write_text,
+    )
     from wmrmoe_ray.eval.seeds import eval_seeds
     from wmrmoe_ray.report.summary import markdown_table, summarise
 
@@ -221,7 +209,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     partial = out / PARTIAL_FILE
-    done = _read_partial(partial) if args.resume else {}
+    done = read_partial_jobs(partial) if args.resume else {}
     if done:
         print(f"resuming: {sum(len(r) for r in done.values())} finished episode(s) kept", file=sys.stderr)
     else:
@@ -233,10 +221,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     written = [0]
 
     def keep(key: str, recs: list[dict[str, Any]]) -> None:
-        with partial.open("a") as f:
-            f.write(json.dumps({"job": key, "records": recs}, default=_json_value) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        append_partial_job(partial, key, recs)
         written[0] += 1
         if interrupt_after and written[0] >= interrupt_after:
             raise KeyboardInterrupt(f"WMRMOE_FAULT_INTERRUPT_EVAL_AFTER={interrupt_after}")

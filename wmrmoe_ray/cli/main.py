@@ -46,6 +46,7 @@ DELEGATED = {
     "report replay": ("wmrmoe_ray.report.replay", "an evaluated episode as an animated bird's-eye GIF"),
     "report html": ("wmrmoe_ray.report.html", "one static page of results from saved records"),
     "report compare": ("wmrmoe_ray.report.curves:compare_main", "one table of several evaluations"),
+    "report front": ("wmrmoe_ray.report.front", "the AER against AEC front of a sweep's search"),
     "report plans": (
         "wmrmoe_ray.report.plans",
         "the mechanism figures (modes, routing within an episode, rollout fidelity) from recorded decisions",

@@ -90,3 +90,28 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def read_partial_jobs(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Job key -> records of an interrupted evaluation (one JSON line per finished job); a torn last
+    line (a crash mid-write) is dropped, so that job runs again."""
+    done: dict[str, list[dict[str, Any]]] = {}
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[entry["job"]] = entry["records"]
+    return done
+
+
+def append_partial_job(path: Path, key: str, records: list[dict[str, Any]]) -> None:
+    """Add one finished job's records to ``path`` and flush it to disk."""
+    with path.open("a") as f:
+        f.write(json.dumps({"job": key, "records": records}, default=_json_value) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _json_value(value: Any) -> Any:
+    return value.item() if hasattr(value, "item") else str(value)

@@ -47,7 +47,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
     from wmrmoe_ray.cluster import check_address
     from wmrmoe_ray.core.strict_config import ConfigError
-    from wmrmoe_ray.eval.policies import resolve
     from wmrmoe_ray.tune.spec import load_spec
 
     try:
@@ -59,7 +58,7 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: give at least 1.")
     out = Path(args.out or os.path.join("runs", spec.name + ("_smoke" if args.smoke else "")))
-    has_outputs = (out / "sweep.json").exists() or (out / "tune").exists()
+    has_outputs = any((out / name).exists() for name in ("sweep.json", "tune", "eval"))
     if args.resume and args.overwrite:
         raise UsageError("--resume and --overwrite contradict each other; pick one.")
     local_exp = args.storage is None and (out / "tune" / spec.name).exists()
@@ -73,13 +72,36 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
     if args.resume:
         _check_same_spec(out, spec)
     if spec.kind == "eval":
-        for ckpt in spec.checkpoints:
-            try:
-                resolve(ckpt)
-            except ValueError as exc:
-                raise UsageError(f"{args.file}: checkpoint {ckpt!r}: {exc}") from None
+        _check_eval_checkpoints(args.file, spec)
     check_address(args.address)
     return {"spec": spec, "out": out}
+
+
+def _check_eval_checkpoints(file: str, spec: Any) -> None:
+    """Every checkpoint of an eval sweep exists and takes every cell's settings (the search's end
+    points stand in for its samples): built here, in milliseconds, before any episode runs."""
+    import dataclasses
+
+    from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
+    from wmrmoe_ray.eval.policies import resolve
+    from wmrmoe_ray.tune.spec import cell_configs, nest_key
+
+    env_cfg = cell_configs(spec, {})[1]
+    for ckpt in spec.checkpoints:
+        try:
+            policy = resolve(ckpt)
+        except ValueError as exc:
+            raise UsageError(f"{file}: checkpoint {ckpt!r}: {exc}") from None
+        if not (spec.grid or spec.search):
+            continue
+        for cell in spec.cells():
+            options: dict[str, Any] = {}
+            for key, value in cell.items():
+                options = deep_merge(options, nest_key(key, value))
+            try:
+                dataclasses.replace(policy, options=options).build(env_cfg)
+            except (ConfigError, ValueError, TypeError) as exc:
+                raise UsageError(f"{file}: checkpoint {ckpt!r} does not take {cell}: {exc}") from None
 
 
 SPEC_FILE = "spec.json"  # the spec a sweep started with (--resume compares against it)
@@ -218,10 +240,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     finally:
         ray.shutdown()
     print((out / "summary.md").read_text())
-    print(
-        f"sweep {spec.name}: {len(meta['trials'])} trial(s), wall {meta['wall_s']:.0f} s, results in {out}/",
-        file=sys.stderr,
+    done = (
+        f"{len(meta['trials'])} trial(s)"
+        if spec.kind == "train"
+        else f"{len(meta['evaluations'])} evaluation(s) of {len(spec.checkpoints)} checkpoint(s)"
     )
+    print(f"sweep {spec.name}: {done}, wall {meta['wall_s']:.0f} s, results in {out}/", file=sys.stderr)
     if meta["failed_trials"]:
         print(
             f"sweep {spec.name}: {len(meta['failed_trials'])} trial(s) failed for good and are left out "

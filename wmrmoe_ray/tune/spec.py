@@ -10,6 +10,11 @@ Cell parameters are dotted paths: ``planner.horizon`` (a :class:`MethodConfig` k
 method's config with its overlay; ``sac`` and ``sac-lag`` take their own config at the sweep's
 preset, and method keys other than ``training.seed`` are refused for them).
 ``training.seed`` is the seed axis: tables report mean +- std over it.
+
+A ``kind: eval`` file with a grid or a search evaluates every listed checkpoint under each cell's
+settings, passed as policy options (``planner.cost_budget``: the d_H front of trained checkpoints);
+each checkpoint then counts as one training seed of every cell. A sweep whose ``objective`` chooses
+a setting evaluates on a validation bank (``budget.seed_bank`` >= 1): bank 0 is the test bank.
 """
 
 from __future__ import annotations
@@ -19,12 +24,14 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
 import yaml
 
 from wmrmoe_ray.baselines.config import ALGOS, PLANNER_ALGOS, baseline_config, method_overlay
 from wmrmoe_ray.core.config import MethodConfig
 from wmrmoe_ray.core.strict_config import ConfigError, check_range, deep_merge, from_mapping, to_dict
 from wmrmoe_ray.envs.config import CMDPConfig, density_factor
+from wmrmoe_ray.eval.seeds import MAX_BANK
 
 ABLATIONS: dict[str, dict[str, Any]] = {
     # paper Table "Ablation Study on MoE Components"
@@ -33,6 +40,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_rl_expert": {"planner": {"use_rl_expert": False}},
     "no_gmm_expert": {"planner": {"use_memory_expert": False}},
     "no_rule_expert": {"planner": {"use_rule_expert": False}},
+    # one-Gaussian CEM in place of GMM-CCEM (paper Fig. "WM_horizon"; the planner's plain_cem)
+    "plain_cem": {"planner": {"plain_cem": True}},
 }
 SEED_KEY = "training.seed"
 ALGO_KEY = "algo"
@@ -43,6 +52,7 @@ class Budget:
     stop_env_steps: int = 300_000  # per trial
     eval_episodes: int = 100  # per density per trial
     densities: tuple[str, ...] = ("low", "medium", "high")
+    seed_bank: int = 0  # evaluation seed bank: 0 the test bank, 1.. validation banks
     checkpoint_every: int = 10  # training iterations between trial checkpoints
     # ... and at most this many seconds between them (0: iterations only): a stopped sweep
     # continues from a trial's last checkpoint, so this bounds the training a stop throws away
@@ -57,6 +67,7 @@ class Budget:
         check_range("budget.stop_env_steps", self.stop_env_steps, 1)
         check_range("budget.eval_episodes", self.eval_episodes, 0)
         check_range("budget.checkpoint_every", self.checkpoint_every, 1)
+        check_range("budget.seed_bank", self.seed_bank, 0, MAX_BANK)
         check_range("budget.checkpoint_every_s", self.checkpoint_every_s, 0.0)
         if not self.densities:
             raise ConfigError("budget.densities is empty; list e.g. [low, medium, high].")
@@ -150,8 +161,12 @@ class SweepSpec:
         if self.kind == "eval":
             if not self.checkpoints:
                 raise ConfigError("kind: eval needs `checkpoints:` (a list of checkpoint directories).")
-            if self.grid or self.search:
-                raise ConfigError("kind: eval takes no grid or search; list `checkpoints:` instead.")
+            self._check_eval_keys()
+        if self.objective is not None and self.budget.seed_bank == 0:
+            raise ConfigError(
+                "this sweep's objective chooses a setting, and budget.seed_bank is 0, the test bank: "
+                "choose on a validation bank (budget.seed_bank: 1) and judge the choice on bank 0 after."
+            )
         for key, values in self.grid.items():
             if not isinstance(values, list) or not values:
                 raise ConfigError(f"grid.{key} must be a non-empty list, got {values!r}.")
@@ -169,6 +184,16 @@ class SweepSpec:
         for cell in self.cells():
             cell_configs(self, cell)
 
+    def _check_eval_keys(self) -> None:
+        """An eval sweep's cells are policy options: no training settings, seeds, algos or env keys."""
+        keys = list(self.grid) + ([self.search.param] if self.search else [])
+        for key in keys:
+            if key in (SEED_KEY, ALGO_KEY, "ablation") or key.startswith(("env.", "training.")):
+                raise ConfigError(
+                    f"kind: eval varies what a trained checkpoint plans with (e.g. planner.cost_budget); "
+                    f"{key} is fixed by training: list checkpoints trained with it, or use kind: train."
+                )
+
     # -- cells -----------------------------------------------------------------------------
     def cells(self) -> list[dict[str, Any]]:
         """The grid's cells (the search's end points stand in for its samples)."""
@@ -178,6 +203,24 @@ class SweepSpec:
         if self.search is not None:
             cells = [{**c, self.search.param: v} for c in cells for v in (self.search.low, self.search.high)]
         return cells
+
+    def eval_cells(self) -> list[dict[str, Any]]:
+        """An eval sweep's cells: the grid's, each with the search's ``num_samples`` values drawn
+        from ``search.seed`` (the same values in every run of the file), one uniformly within each
+        of ``num_samples`` equal slices of the range (of its log with ``log``: stratified, so a
+        front of few budgets spans the range), in increasing order."""
+        keys = list(self.grid)
+        cells = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*self.grid.values())]
+        cells = cells or [{}]
+        if self.search is None:
+            return cells
+        s = self.search
+        u = (np.arange(s.num_samples) + np.random.default_rng(s.seed).random(s.num_samples)) / s.num_samples
+        if s.log:
+            values = np.exp(np.log(s.low) + u * (np.log(s.high) - np.log(s.low)))
+        else:
+            values = s.low + u * (s.high - s.low)
+        return [{**c, s.param: round(float(v), 4)} for c in cells for v in values]
 
 
 def cell_algo(cell: dict[str, Any]) -> str:
@@ -205,7 +248,7 @@ def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[Any, CMDPConfig
         elif key.startswith("env."):
             env[key[4:]] = value
         else:
-            method = deep_merge(method, _nest(key, value))
+            method = deep_merge(method, nest_key(key, value))
     if not planner_algo:
         return baseline_config(algo, spec.preset, method), CMDPConfig.from_dict(env)
     return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
@@ -216,7 +259,7 @@ def cell_label(cell: dict[str, Any]) -> str:
     return ", ".join(parts) if parts else "all"
 
 
-def _nest(path: str, value: Any) -> dict[str, Any]:
+def nest_key(path: str, value: Any) -> dict[str, Any]:
     out: Any = value
     for part in reversed(path.split(".")):
         out = {part: out}

@@ -12,6 +12,7 @@ Layout under ``--out`` (default ``runs/<name>``):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -19,8 +20,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.eval.outputs import read_parquet_records, write_json, write_parquet, write_text
-from wmrmoe_ray.tune.spec import SEED_KEY, SweepSpec, cell_configs, cell_label, spec_dict
+from wmrmoe_ray.core.strict_config import deep_merge
+from wmrmoe_ray.eval.outputs import (
+    append_partial_job,
+    read_parquet_records,
+    read_partial_jobs,
+    write_json,
+    write_parquet,
+    write_text,
+)
+from wmrmoe_ray.tune.spec import SEED_KEY, SweepSpec, cell_configs, cell_label, nest_key, spec_dict
 
 
 def param_space(spec: SweepSpec) -> dict[str, Any]:
@@ -195,7 +204,7 @@ def evaluate_trials(
         policy = resolve(trial["checkpoint"])
         _, env_cfg = cell_configs(spec, trial["cell"])
         configs = [env_cfg.replace(density=_density_value(d)) for d in spec.budget.densities]
-        tasks = make_tasks(configs, spec.budget.eval_episodes, 0)
+        tasks = make_tasks(configs, spec.budget.eval_episodes, spec.budget.seed_bank)
         recs = run_tasks(policy, tasks, workers, progress=progress, batch=DEFAULT_BATCH)
         for r in recs:
             r["trial_id"] = trial["trial_id"]
@@ -217,27 +226,65 @@ def _density_value(d: str) -> Any:
 
 
 def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = True) -> list[dict[str, Any]]:
+    """Every checkpoint, under every eval cell's policy options, at every density.
+
+    Without a grid or search each checkpoint is its own cell (named by its policy label); with one,
+    the cells are the grid's (:meth:`SweepSpec.eval_cells`) and checkpoint ``i`` is training seed
+    ``i`` of each. Each (checkpoint, cell) run keeps its finished jobs in
+    ``eval/<id>.partial.jsonl`` as they end and its records in ``eval/<id>.parquet``: a stopped
+    sweep run again with ``--resume`` evaluates only what is missing.
+    """
     from wmrmoe_ray.eval.harness import DEFAULT_BATCH, make_tasks, run_tasks
     from wmrmoe_ray.eval.policies import resolve
 
+    cache = out / "eval"
+    cache.mkdir(parents=True, exist_ok=True)
     records: list[dict[str, Any]] = []
     base_env = cell_configs(spec, {})[1]
     configs = [base_env.replace(density=_density_value(d)) for d in spec.budget.densities]
-    for i, ckpt in enumerate(spec.checkpoints):
-        policy = resolve(ckpt)
-        recs = run_tasks(
-            policy,
-            make_tasks(configs, spec.budget.eval_episodes, 0),
-            workers,
-            progress=progress,
-            batch=DEFAULT_BATCH,
-        )
-        for r in recs:
-            r["trial_id"] = f"checkpoint_{i}"
-            r["cell"] = policy.label
-            r["train_seed"] = 0
-        records.extend(recs)
+    tasks = make_tasks(configs, spec.budget.eval_episodes, spec.budget.seed_bank)
+    varied = bool(spec.grid or spec.search)
+    cells = spec.eval_cells() if varied else [{}]
+    for j, cell in enumerate(cells):
+        options: dict[str, Any] = {}
+        for key, value in cell.items():
+            options = deep_merge(options, nest_key(key, value))
+        for i, ckpt in enumerate(spec.checkpoints):
+            policy = dataclasses.replace(resolve(ckpt), options=options)
+            run_id = f"checkpoint_{i}" + (f"_cell_{j}" if varied else "")
+            recs = _cached_run(cache / run_id, policy, tasks, workers, progress, DEFAULT_BATCH, run_tasks)
+            for r in recs:
+                r["trial_id"] = run_id
+                r["cell"] = cell_label(cell) if varied else policy.label
+                r["train_seed"] = i if varied else 0
+                r["checkpoint"] = ckpt
+                for k, v in cell.items():
+                    r[f"param_{k}"] = str(v)
+            records.extend(recs)
     return records
+
+
+def _cached_run(
+    stem: Path, policy: Any, tasks: list[Any], workers: int, progress: bool, batch: int, run_tasks: Any
+) -> list[dict[str, Any]]:
+    """``run_tasks`` with its records kept at ``stem.parquet`` and its finished jobs, as they end,
+    at ``stem.partial.jsonl`` (read back, and not run again, when the sweep is run again)."""
+    final, partial = stem.with_suffix(".parquet"), stem.with_suffix(".partial.jsonl")
+    if final.exists():
+        return read_parquet_records(final)
+    done = read_partial_jobs(partial) if partial.exists() else {}
+    recs = run_tasks(
+        policy,
+        tasks,
+        workers,
+        progress=progress,
+        batch=batch,
+        done=done,
+        on_job=lambda key, recs: append_partial_job(partial, key, recs),
+    )
+    write_parquet(final, recs)
+    partial.unlink(missing_ok=True)
+    return recs
 
 
 def run_sweep(
@@ -279,6 +326,7 @@ def run_sweep(
         "smoke": smoke,
         "trials": trials,
         "failed_trials": [t["trial_id"] for t in failed],
+        "evaluations": sorted({str(r["trial_id"]) for r in records}) if spec.kind == "eval" else [],
         "criteria": criteria,
         "best": best,
         "runner_nodes": nodes,
