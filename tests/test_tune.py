@@ -379,3 +379,33 @@ def test_an_eval_sweep_runs_end_to_end_and_names_its_best_budget(tmp_path, capsy
     bad = _eval_sweep_file(tmp_path, [ckpt], "grid: {planner.horizn: [3]}\n")
     assert main(["tune", str(bad), "--out", str(tmp_path / "o2")]) == 2
     assert "horizn" in capsys.readouterr().err
+
+
+def test_cells_are_paired_against_the_reference_by_training_seed_and_episode():
+    from wmrmoe_ray.report.sweep_table import paired_against, paired_markdown
+
+    def rec(cell, seed, ep, ret, ok):
+        return {
+            "cell": cell,
+            "density_level": "medium",
+            "train_seed": seed,
+            "seed": ep,
+            "return": ret,
+            "success": ok,
+        }
+
+    records = [rec("ablation=full", s, e, 100.0 + 10 * s + e, 1.0) for s in (0, 1) for e in range(4)]
+    records += [rec("ablation=no_router", 0, e, 90.0 + e, 1.0 if e else 0.0) for e in range(4)]
+    records += [rec("ablation=no_router", 1, e, 100.0 + e + (e % 2), 1.0) for e in range(4)]
+    records += [rec("ablation=no_router", 2, e, 0.0, 0.0) for e in range(4)]  # no reference on seed 2
+    (row,) = paired_against(records, "ablation=full")
+    assert row["cell"] == "ablation=no_router" and [x["seed"] for x in row["per_seed"]] == [0, 1]
+    assert row["per_seed"][0]["AER"] == pytest.approx(-10.0) and row["per_seed"][0]["AER_se"] == 0.0
+    assert row["per_seed"][0]["SR"] == pytest.approx(-25.0) and row["per_seed"][1]["SR"] == 0.0
+    assert row["per_seed"][1]["AER"] == pytest.approx(-9.5)
+    assert row["AER_mean"] == pytest.approx(-9.75) and row["AER_std"] == pytest.approx(0.25)
+    assert "| ablation=no_router | medium | 0: -10.0 ± 0.0, 1: -9.5 ± 0.3 | -9.8 ± 0.2 |" in "\n".join(
+        paired_markdown([row])
+    )
+    with pytest.raises(ConfigError, match="reference 'ablation=fll' is not a cell"):
+        load_spec(TUNE_DIR / "ablations.yaml", overrides={"reference": "ablation=fll"})

@@ -11,6 +11,7 @@ success: >
   w/o GMM expert has the lowest SR (74.5 %); w/o rule expert the highest speed and a high cost.
   Check: full >= every ablation in SR at medium density.
 preset: cpu
+reference: "ablation=full"  # every other cell minus this one, paired by training seed and episode
 grid:
   ablation: [full, no_router, no_rl_expert, no_gmm_expert, no_rule_expert, plain_cem]
   training.seed: [0, 1]

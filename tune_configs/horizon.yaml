@@ -9,6 +9,7 @@ success: >
   early; H = 20 oscillates. Check: the H = 15 cell has the highest AER at medium density and an
   SR of at least 95 %.
 preset: cpu
+reference: "planner.horizon=15"  # every other cell minus this one, paired by training seed and episode
 grid:
   planner.horizon: [5, 10, 15, 20]
   training.seed: [0, 1]
@@ -22,6 +23,7 @@ criteria:
   - {metric: SR, op: ">=", value: 95.0, density: medium, cell: "planner.horizon=15"}
 smoke:
   preset: debug
+  reference: "planner.horizon=4"
   env: {vehicles_count: 8, duration: 3.0}
   grid:
     planner.horizon: [2, 4]

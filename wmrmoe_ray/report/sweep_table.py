@@ -102,6 +102,75 @@ def best_and_front(spec: Any, cells: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def paired_against(records: Iterable[Mapping[str, Any]], reference: str) -> list[dict[str, Any]]:
+    """Each other cell minus ``reference``, per density, paired by training seed and episode seed
+    (the same model seed on the same traffic): per training seed the mean and standard error over
+    its episodes of the AER difference and the SR difference (points), and over the seeds both
+    cells ran, the mean of the per-seed means with their std over seeds."""
+    by: dict[tuple[str, str, int], dict[int, Mapping[str, Any]]] = defaultdict(dict)
+    for r in records:
+        by[(str(r["cell"]), str(r["density_level"]), int(r.get("train_seed", 0)))][int(r["seed"])] = r
+    out = []
+    for cell, density in sorted({(c, d) for c, d, _ in by if c != reference}):
+        per_seed = []
+        for (c, d, seed), eps in sorted(by.items()):
+            ref = by.get((reference, d, seed))
+            if c != cell or d != density or not ref:
+                continue
+            common = sorted(set(eps) & set(ref))
+            if not common:
+                continue
+            aer = np.array([float(eps[k]["return"]) - float(ref[k]["return"]) for k in common])
+            sr = np.array([float(eps[k]["success"]) - float(ref[k]["success"]) for k in common]) * 100.0
+            se = float(aer.std(ddof=1) / np.sqrt(len(aer))) if len(aer) > 1 else float("nan")
+            per_seed.append(
+                {
+                    "seed": seed,
+                    "episodes": len(common),
+                    "AER": float(aer.mean()),
+                    "AER_se": se,
+                    "SR": float(sr.mean()),
+                }
+            )
+        if per_seed:
+            a, b = np.array([x["AER"] for x in per_seed]), np.array([x["SR"] for x in per_seed])
+            out.append(
+                {
+                    "cell": cell,
+                    "density": density,
+                    "reference": reference,
+                    "per_seed": per_seed,
+                    "AER_mean": float(a.mean()),
+                    "AER_std": float(a.std()),
+                    "SR_mean": float(b.mean()),
+                    "SR_std": float(b.std()),
+                }
+            )
+    out.sort(key=lambda r: (DENSITY_ORDER.get(r["density"], 9), r["cell"]))
+    return out
+
+
+def paired_markdown(paired: list[dict[str, Any]]) -> list[str]:
+    if not paired:
+        return []
+    lines = [
+        "",
+        f"Paired against `{paired[0]['reference']}` (the same training seed on the same episodes):",
+        "",
+        "| Cell | Density | AER minus the reference's, per training seed (± SE over episodes) | "
+        "over seeds | SR minus the reference's (points), per seed | over seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in paired:
+        aer = ", ".join(f"{x['seed']}: {x['AER']:+.1f} ± {x['AER_se']:.1f}" for x in r["per_seed"])
+        sr = ", ".join(f"{x['seed']}: {x['SR']:+.1f}" for x in r["per_seed"])
+        lines.append(
+            f"| {r['cell']} | {r['density']} | {aer} | {r['AER_mean']:+.1f} ± {r['AER_std']:.1f} | {sr} | "
+            f"{r['SR_mean']:+.1f} ± {r['SR_std']:.1f} |"
+        )
+    return lines
+
+
 def _pm(row: dict[str, Any] | None, name: str) -> str:
     if row is None:
         return "—"
@@ -109,7 +178,11 @@ def _pm(row: dict[str, Any] | None, name: str) -> str:
 
 
 def sweep_markdown(
-    spec: Any, cells: list[dict[str, Any]], criteria: list[dict[str, Any]], best: dict[str, Any] | None
+    spec: Any,
+    cells: list[dict[str, Any]],
+    criteria: list[dict[str, Any]],
+    best: dict[str, Any] | None,
+    paired: list[dict[str, Any]] | None = None,
 ) -> str:
     densities = sorted({c["density"] for c in cells}, key=lambda d: (DENSITY_ORDER.get(d, 9), d))
     names = sorted({c["cell"] for c in cells})
@@ -140,6 +213,7 @@ def sweep_markdown(
             + " | ".join(_pm(c, m) for m in ("SR", "AER", "AEC", "AS", "ATD"))
             + f" | {c['std_over']} |"
         )
+    lines += paired_markdown(paired or [])
     if criteria:
         lines += ["", "| Criterion | Cell | Value | Holds |", "|---|---|---|---|"]
         for c in criteria:

@@ -147,6 +147,7 @@ class SweepSpec:
     search: Search | None = None
     objective: Objective | None = None
     criteria: tuple[Criterion, ...] = ()
+    reference: str = ""  # a cell's label (e.g. "ablation=full"): the others' differences, paired
     checkpoints: tuple[str, ...] = ()  # kind: eval
     max_concurrent_trials: int = 0  # 0: as many as the cluster's resources allow
     smoke: dict[str, Any] = field(default_factory=dict)  # overrides applied by --smoke
@@ -178,6 +179,12 @@ class SweepSpec:
                 unknown = [v for v in values if v not in ALGOS]
                 if unknown:
                     raise ConfigError(f"grid.algo: unknown {unknown}; choose from {', '.join(ALGOS)}.")
+        labels = [cell_label(c) for c in (self.eval_cells() if self.kind == "eval" else self.cells())]
+        if self.reference and self.reference not in labels:
+            raise ConfigError(
+                f"reference {self.reference!r} is not a cell of this sweep; choose one of "
+                f"{sorted(set(labels))}."
+            )
         if self.max_concurrent_trials < 0:
             raise ConfigError("max_concurrent_trials must be >= 0.")
         # every cell must build: the method and env configs are strict

@@ -298,7 +298,13 @@ def run_sweep(
     storage: str | None = None,
 ) -> dict[str, Any]:
     """The whole sweep (Ray must be initialised); writes the outputs listed in the module doc."""
-    from wmrmoe_ray.report.sweep_table import aggregate_cells, best_and_front, check_criteria, sweep_markdown
+    from wmrmoe_ray.report.sweep_table import (
+        aggregate_cells,
+        best_and_front,
+        check_criteria,
+        paired_against,
+        sweep_markdown,
+    )
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
@@ -311,10 +317,11 @@ def run_sweep(
     cells = aggregate_cells(records)
     criteria = check_criteria(spec, cells)
     best = best_and_front(spec, cells) if spec.objective else None
+    paired = paired_against(records, spec.reference) if spec.reference else []
     write_parquet(out / "episodes.parquet", records)
     write_parquet(out / "results.parquet", cells)
     failed = [t for t in trials if t.get("failed")]
-    summary = sweep_markdown(spec, cells, criteria, best)
+    summary = sweep_markdown(spec, cells, criteria, best, paired)
     if failed:
         summary += "\n## Failed trials (left out of the tables)\n\n" + "".join(
             f"- `{t['trial_id']}` ({cell_label(t['cell'])}): {t['error'].splitlines()[0]}\n" for t in failed
@@ -329,6 +336,7 @@ def run_sweep(
         "evaluations": sorted({str(r["trial_id"]) for r in records}) if spec.kind == "eval" else [],
         "criteria": criteria,
         "best": best,
+        "paired": paired,
         "runner_nodes": nodes,
         "trial_nodes": sorted(
             {str(t["metrics"]["trial_node"]) for t in trials if t["metrics"].get("trial_node")}
