@@ -409,3 +409,16 @@ def test_cells_are_paired_against_the_reference_by_training_seed_and_episode():
     )
     with pytest.raises(ConfigError, match="reference 'ablation=fll' is not a cell"):
         load_spec(TUNE_DIR / "ablations.yaml", overrides={"reference": "ablation=fll"})
+
+
+def test_an_interrupted_sweep_says_what_is_kept_and_how_to_go_on(monkeypatch, capsys):
+    from wmrmoe_ray.cli.main import main
+    from wmrmoe_ray.tune import command
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(command, "cmd_tune", interrupted)
+    assert main(["tune", str(TUNE_DIR / "seeds.yaml")]) == 130
+    err = capsys.readouterr().err
+    assert "finished trials and evaluation groups are kept" in err and "--resume" in err

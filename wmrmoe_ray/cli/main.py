@@ -121,6 +121,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "(continue with the same arguments and --resume).",
                 file=sys.stderr,
             )
+        elif args.command == "tune":
+            print(
+                "wmrmoe tune: interrupted; the finished trials and evaluation groups are kept under --out "
+                "(continue with the same arguments and --resume).",
+                file=sys.stderr,
+            )
         else:
             print(f"wmrmoe {args.command}: interrupted; nothing was written.", file=sys.stderr)
         return 130
