@@ -374,6 +374,9 @@ def test_an_eval_sweep_runs_end_to_end_and_names_its_best_budget(tmp_path, capsy
     table = capsys.readouterr().out
     assert png.stat().st_size > 1000 and "| best |" in table
     assert f"| {meta['best']['best_cell']} | 1 | 1 |" in table
+    page = tmp_path / "page"
+    assert main(["report", "html", str(out), "--out", str(page)]) == 0
+    assert 'src="front-0.png"' in (page / "index.html").read_text() and (page / "front-0.png").exists()
     assert main(["report", "front", str(tmp_path / "nowhere")]) == 2
     assert "finished `wmrmoe tune` run" in capsys.readouterr().err
     bad = _eval_sweep_file(tmp_path, [ckpt], "grid: {planner.horizn: [3]}\n")

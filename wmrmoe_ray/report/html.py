@@ -7,7 +7,8 @@ Each ``DIR`` may be:
   recorded episode (``wmrmoe report replay``);
 - a training run (``wmrmoe train --out``: ``results.parquet``): its binned learning curve as a
   figure (``wmrmoe report curves``);
-- a sweep (``wmrmoe tune --out``: ``summary.md``): its summary as text;
+- a sweep (``wmrmoe tune --out``: ``summary.md``): its summary as text, and for a search with an
+  objective its AER against AEC front as a figure (``wmrmoe report front``);
 - recorded decisions (``wmrmoe record plans --out``: ``plans.npz``): the mode, routing and
   rollout-fidelity figures and their tables (``wmrmoe report plans``).
 
@@ -50,14 +51,16 @@ def _density_table(evals: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def build(inputs: Sequence[Path], out: Path, bin_steps: int = 5000) -> dict[str, Any]:
-    """Write the page; returns what it holds (``evaluations``, ``curves``, ``replays``, ``sweeps``)."""
+    """Write the page; returns what it holds (``evaluations``, ``curves``, ``replays``, ``sweeps``,
+    ``fronts``, ``plans``)."""
     from wmrmoe_ray.report.curves import learning_curve, plot_curve, read_results
     from wmrmoe_ray.report.replay import load_episode, render_gif
 
     out.mkdir(parents=True, exist_ok=True)
     evals: list[tuple[str, dict[str, Any]]] = []
     sections: list[str] = []
-    held: dict[str, list[str]] = {"evaluations": [], "curves": [], "replays": [], "sweeps": [], "plans": []}
+    kinds = ("evaluations", "curves", "replays", "sweeps", "fronts", "plans")
+    held: dict[str, list[str]] = {k: [] for k in kinds}
     for i, d in enumerate(Path(p) for p in inputs):
         shown = False
         if (d / "summary.json").exists() and (d / "run.json").exists():
@@ -93,6 +96,17 @@ def build(inputs: Sequence[Path], out: Path, bin_steps: int = 5000) -> dict[str,
             )
             held["sweeps"].append(str(d))
             shown = True
+            from wmrmoe_ray.report.front import load_front, plot_front
+
+            try:
+                front = load_front(d)
+            except ValueError:  # a sweep without an objective has no front
+                front = None
+            if front is not None:
+                png = f"front-{i}.png"
+                plot_front(front, out / png)
+                sections.append(f'<img src="{png}" alt="front of {html.escape(d.name)}">')
+                held["fronts"].append(png)
         if (d / "plans.npz").exists() and (d / "meta.json").exists():
             from wmrmoe_ray.report.plans import build as build_plans
 
