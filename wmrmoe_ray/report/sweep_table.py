@@ -223,7 +223,8 @@ def sweep_markdown(
     if best is not None:
         lines += [
             "",
-            f"Objective: {best['objective']}; best cell: **{best['best_cell']}**",
+            f"Objective: {best['objective']}; best cell: "
+            f"**{best['best_cell'] or 'none meets the constraint'}**",
             "",
             "| Front (AER up, AEC down) | AER | AEC | SR (%) |",
             "|---|---|---|---|",
