@@ -464,9 +464,8 @@ def _curves_main(argv: Sequence[str]) -> int:
         help="env steps of the learning check's two windows (default 20000; 0: no check)",
     )
     a = p.parse_args(argv)
-    if (
-        len(a.run) > 1 or "+" in a.run[0] or _group_arg(a.run[0])[0] is not None
-    ):  # groups of runs: per group, mean ± std over its seeds
+    grouped = len(a.run) > 1 or "+" in a.run[0] or _group_arg(a.run[0])[0] is not None
+    if grouped:  # groups of runs: per group, mean ± std over its seeds
         if a.max_env_steps is not None and not a.max_env_steps > 0:
             raise ReportError(f"--max-env-steps must be > 0 (got {a.max_env_steps}).")
         items = run_group_rows(a.run)

@@ -82,9 +82,9 @@ def _check_eval_checkpoints(file: str, spec: Any) -> None:
     points stand in for its samples): built here, in milliseconds, before any episode runs."""
     import dataclasses
 
-    from wmrmoe_ray.core.strict_config import ConfigError, deep_merge
+    from wmrmoe_ray.core.strict_config import ConfigError
     from wmrmoe_ray.eval.policies import resolve
-    from wmrmoe_ray.tune.spec import cell_configs, nest_key
+    from wmrmoe_ray.tune.spec import cell_configs, cell_options
 
     env_cfg = cell_configs(spec, {})[1]
     for ckpt in spec.checkpoints:
@@ -95,11 +95,8 @@ def _check_eval_checkpoints(file: str, spec: Any) -> None:
         if not (spec.grid or spec.search):
             continue
         for cell in spec.cells():
-            options: dict[str, Any] = {}
-            for key, value in cell.items():
-                options = deep_merge(options, nest_key(key, value))
             try:
-                dataclasses.replace(policy, options=options).build(env_cfg)
+                dataclasses.replace(policy, options=cell_options(cell)).build(env_cfg)
             except (ConfigError, ValueError, TypeError) as exc:
                 raise UsageError(f"{file}: checkpoint {ckpt!r} does not take {cell}: {exc}") from None
 

@@ -202,11 +202,14 @@ class SweepSpec:
                 )
 
     # -- cells -----------------------------------------------------------------------------
-    def cells(self) -> list[dict[str, Any]]:
-        """The grid's cells (the search's end points stand in for its samples)."""
+    def _grid_cells(self) -> list[dict[str, Any]]:
         keys = list(self.grid)
         cells = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*self.grid.values())]
-        cells = cells or [{}]
+        return cells or [{}]
+
+    def cells(self) -> list[dict[str, Any]]:
+        """The grid's cells (the search's end points stand in for its samples)."""
+        cells = self._grid_cells()
         if self.search is not None:
             cells = [{**c, self.search.param: v} for c in cells for v in (self.search.low, self.search.high)]
         return cells
@@ -216,9 +219,7 @@ class SweepSpec:
         from ``search.seed`` (the same values in every run of the file), one uniformly within each
         of ``num_samples`` equal slices of the range (of its log with ``log``: stratified, so a
         front of few budgets spans the range), in increasing order."""
-        keys = list(self.grid)
-        cells = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*self.grid.values())]
-        cells = cells or [{}]
+        cells = self._grid_cells()
         if self.search is None:
             return cells
         s = self.search
@@ -255,10 +256,19 @@ def cell_configs(spec: SweepSpec, cell: dict[str, Any]) -> tuple[Any, CMDPConfig
         elif key.startswith("env."):
             env[key[4:]] = value
         else:
-            method = deep_merge(method, nest_key(key, value))
+            method = deep_merge(method, _nest(key, value))
     if not planner_algo:
         return baseline_config(algo, spec.preset, method), CMDPConfig.from_dict(env)
     return MethodConfig.from_preset(spec.preset, method), CMDPConfig.from_dict(env)
+
+
+def cell_options(cell: dict[str, Any]) -> dict[str, Any]:
+    """An eval cell's dotted keys as nested policy options (``planner.cost_budget=0.2`` ->
+    ``{"planner": {"cost_budget": 0.2}}``)."""
+    options: dict[str, Any] = {}
+    for key, value in cell.items():
+        options = deep_merge(options, _nest(key, value))
+    return options
 
 
 def cell_label(cell: dict[str, Any]) -> str:
@@ -266,7 +276,7 @@ def cell_label(cell: dict[str, Any]) -> str:
     return ", ".join(parts) if parts else "all"
 
 
-def nest_key(path: str, value: Any) -> dict[str, Any]:
+def _nest(path: str, value: Any) -> dict[str, Any]:
     out: Any = value
     for part in reversed(path.split(".")):
         out = {part: out}

@@ -17,10 +17,10 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from wmrmoe_ray.core.strict_config import deep_merge
 from wmrmoe_ray.eval.outputs import (
     append_partial_job,
     read_parquet_records,
@@ -29,7 +29,7 @@ from wmrmoe_ray.eval.outputs import (
     write_parquet,
     write_text,
 )
-from wmrmoe_ray.tune.spec import SEED_KEY, SweepSpec, cell_configs, cell_label, nest_key, spec_dict
+from wmrmoe_ray.tune.spec import SEED_KEY, SweepSpec, cell_configs, cell_label, cell_options, spec_dict
 
 
 def param_space(spec: SweepSpec) -> dict[str, Any]:
@@ -175,8 +175,9 @@ def collect_trials(grid: Any) -> list[dict[str, Any]]:
 def evaluate_trials(
     spec: SweepSpec, out: Path, trials: list[dict[str, Any]], workers: int, progress: bool = True
 ) -> list[dict[str, Any]]:
-    """Harness evaluation of each trial's final checkpoint at every density (cached per trial)."""
-    from wmrmoe_ray.eval.harness import DEFAULT_BATCH, make_tasks, run_tasks
+    """Harness evaluation of each trial's final checkpoint at every density (cached per trial,
+    :func:`_cached_run`)."""
+    from wmrmoe_ray.eval.harness import make_tasks
     from wmrmoe_ray.eval.policies import resolve
 
     cache = out / "eval"
@@ -193,26 +194,21 @@ def evaluate_trials(
                 file=sys.stderr,
             )
             continue
-        file = cache / f"{trial['trial_id']}.parquet"
-        if file.exists():
-            records.extend(read_parquet_records(file))
-            continue
-        if spec.budget.eval_episodes == 0:
+        stem = cache / trial["trial_id"]
+        if spec.budget.eval_episodes == 0 and not stem.with_suffix(".parquet").exists():
             continue
         if not trial["checkpoint"]:
             raise RuntimeError(f"trial {trial['trial_id']} left no checkpoint to evaluate")
-        policy = resolve(trial["checkpoint"])
         _, env_cfg = cell_configs(spec, trial["cell"])
         configs = [env_cfg.replace(density=_density_value(d)) for d in spec.budget.densities]
         tasks = make_tasks(configs, spec.budget.eval_episodes, spec.budget.seed_bank)
-        recs = run_tasks(policy, tasks, workers, progress=progress, batch=DEFAULT_BATCH)
+        recs = _cached_run(stem, lambda c=trial["checkpoint"]: resolve(c), tasks, workers, progress)
         for r in recs:
             r["trial_id"] = trial["trial_id"]
             r["cell"] = cell_label(trial["cell"])
             r["train_seed"] = int(trial["cell"].get(SEED_KEY, spec_seed(spec)))
             for k, v in trial["cell"].items():
                 r[f"param_{k}"] = str(v)
-        write_parquet(file, recs)
         records.extend(recs)
     return records
 
@@ -234,7 +230,7 @@ def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = Tr
     ``eval/<id>.partial.jsonl`` as they end and its records in ``eval/<id>.parquet``: a stopped
     sweep run again with ``--resume`` evaluates only what is missing.
     """
-    from wmrmoe_ray.eval.harness import DEFAULT_BATCH, make_tasks, run_tasks
+    from wmrmoe_ray.eval.harness import make_tasks
     from wmrmoe_ray.eval.policies import resolve
 
     cache = out / "eval"
@@ -246,13 +242,10 @@ def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = Tr
     varied = bool(spec.grid or spec.search)
     cells = spec.eval_cells() if varied else [{}]
     for j, cell in enumerate(cells):
-        options: dict[str, Any] = {}
-        for key, value in cell.items():
-            options = deep_merge(options, nest_key(key, value))
         for i, ckpt in enumerate(spec.checkpoints):
-            policy = dataclasses.replace(resolve(ckpt), options=options)
+            policy = dataclasses.replace(resolve(ckpt), options=cell_options(cell))
             run_id = f"checkpoint_{i}" + (f"_cell_{j}" if varied else "")
-            recs = _cached_run(cache / run_id, policy, tasks, workers, progress, DEFAULT_BATCH, run_tasks)
+            recs = _cached_run(cache / run_id, lambda p=policy: p, tasks, workers, progress)
             for r in recs:
                 r["trial_id"] = run_id
                 r["cell"] = cell_label(cell) if varied else policy.label
@@ -265,20 +258,23 @@ def run_eval_sweep(spec: SweepSpec, out: Path, workers: int, progress: bool = Tr
 
 
 def _cached_run(
-    stem: Path, policy: Any, tasks: list[Any], workers: int, progress: bool, batch: int, run_tasks: Any
+    stem: Path, policy: Callable[[], Any], tasks: list[Any], workers: int, progress: bool
 ) -> list[dict[str, Any]]:
-    """``run_tasks`` with its records kept at ``stem.parquet`` and its finished jobs, as they end,
-    at ``stem.partial.jsonl`` (read back, and not run again, when the sweep is run again)."""
+    """The harness's records of ``policy()`` on ``tasks``, kept at ``stem.parquet``, with its
+    finished jobs kept as they end at ``stem.partial.jsonl``: when the sweep runs again, a kept
+    parquet is read back (the policy is not even resolved) and kept jobs are not run again."""
+    from wmrmoe_ray.eval.harness import DEFAULT_BATCH, run_tasks
+
     final, partial = stem.with_suffix(".parquet"), stem.with_suffix(".partial.jsonl")
     if final.exists():
         return read_parquet_records(final)
     done = read_partial_jobs(partial) if partial.exists() else {}
     recs = run_tasks(
-        policy,
+        policy(),
         tasks,
         workers,
         progress=progress,
-        batch=batch,
+        batch=DEFAULT_BATCH,
         done=done,
         on_job=lambda key, recs: append_partial_job(partial, key, recs),
     )
