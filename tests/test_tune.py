@@ -75,6 +75,18 @@ def test_bad_sweep_input_names_the_problem(overrides, message):
         load_spec(path, overrides=overrides)
 
 
+def test_spec_set_overrides_a_dotted_grid_key_and_keeps_the_others():
+    from wmrmoe_ray.cli.common import parse_assignments
+
+    over = parse_assignments(
+        ["grid.planner.horizon=[10,15]", "budget.stop_env_steps=300000"], "--spec-set", flat_under=("grid",)
+    )
+    assert over == {"grid": {"planner.horizon": [10, 15]}, "budget": {"stop_env_steps": 300000}}
+    spec = load_spec(pathlib.Path(CONFIGS[0]).parent / "horizon.yaml", overrides=over)
+    assert spec.grid == {"planner.horizon": [10, 15], "training.seed": [0, 1]}
+    assert spec.budget.stop_env_steps == 300000
+
+
 def test_cli_refuses_bad_files_before_ray_starts(tmp_path, capsys):
     import ray
 

@@ -58,9 +58,16 @@ def add_assignments(
 
 
 def parse_assignments(
-    items: Sequence[str] | None, what: str, example: str = "vehicles_count=20"
+    items: Sequence[str] | None,
+    what: str,
+    example: str = "vehicles_count=20",
+    flat_under: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """``["a=1", "reward.w_c=0.5"]`` -> nested dict with YAML-typed values."""
+    """``["a=1", "reward.w_c=0.5"]`` -> nested dict with YAML-typed values.
+
+    Under a top-level key in ``flat_under`` the rest of the key stays one dotted key:
+    ``grid.planner.horizon=[5,10]`` -> ``{"grid": {"planner.horizon": [5, 10]}}``.
+    """
     out: dict[str, Any] = {}
     for item in items or []:
         key, sep, raw = item.partition("=")
@@ -72,6 +79,8 @@ def parse_assignments(
             raise UsageError(f"{what} {item!r}: cannot parse the value ({exc}).") from None
         node = out
         parts = key.split(".")
+        if len(parts) > 2 and parts[0] in flat_under:
+            parts = [parts[0], ".".join(parts[1:])]
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):

@@ -37,7 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         p,
         "--spec-set",
         dest="spec_set",
-        help="sweep-file override, e.g. --spec-set runners.num_env_runners=4 (repeatable)",
+        help="sweep-file override, e.g. --spec-set runners.num_env_runners=4 or --spec-set "
+        "grid.planner.horizon=[10,15] (a grid key keeps its dots; repeatable)",
         what="sweep-file overrides KEY=VALUE",
     )
     p.add_argument("--no-progress", action="store_true")
@@ -51,7 +52,9 @@ def prepare_tune(args: argparse.Namespace) -> dict[str, Any]:
 
     try:
         spec = load_spec(
-            args.file, smoke=args.smoke, overrides=parse_assignments(args.spec_set, "--spec-set")
+            args.file,
+            smoke=args.smoke,
+            overrides=parse_assignments(args.spec_set, "--spec-set", flat_under=("grid",)),
         )
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
