@@ -119,5 +119,44 @@ def main() -> None:
                 )
 
 
+TRAINING_REFS = {0: DAY24 / "main", 1: DAY24 / "c1"}  # the cpu preset's runs at d_H 1.5, same seeds
+WINDOW = (60_000, 110_200)  # env steps: from 10 000 steps after the planner's start to the budget
+
+
+def training_window(results: Path) -> tuple[float, float, float, int]:
+    """Episode-weighted training SR, AER, AEC over WINDOW, and the episode count."""
+    d = pd.read_parquet(results)
+    lifetime = d["episodes"].astype(float).fillna(0.0).cummax()  # RLlib's lifetime count
+    d = d.assign(n=lifetime.diff().fillna(lifetime.iloc[0]))  # episodes finished in the iteration
+    d = d[(d["env_steps"] > WINDOW[0]) & (d["env_steps"] <= WINDOW[1]) & (d["n"] > 0)]
+    w = d["n"]
+    return (
+        float((d["SR"] * w).sum() / w.sum()),
+        float((d["AER"] * w).sum() / w.sum()),
+        float((d["AEC"] * w).sum() / w.sum()),
+        int(w.sum()),
+    )
+
+
+def training_table() -> None:
+    print()
+    print(
+        f"Training episodes from {WINDOW[0]} to 110 000 env steps (episode-weighted; training, not a result):"
+    )
+    print()
+    print(
+        "| seed | d_H 1.5 (the preset): SR (%) / AER / AEC / episodes | d_H 0.23 | SR difference (points) |"
+    )
+    print("|---|---|---|---|")
+    for seed, ref in TRAINING_REFS.items():
+        run = HERE / f"dh023-{seed}" / "results.parquet"
+        if not run.exists():
+            continue
+        a, b = training_window(ref / "results.parquet"), training_window(run)
+        fmt = "{:.1f} / {:.1f} / {:.1f} / {}"
+        print(f"| {seed} | {fmt.format(*a)} | {fmt.format(*b)} | {b[0] - a[0]:+.1f} |")
+
+
 if __name__ == "__main__":
     main()
+    training_table()
