@@ -75,7 +75,9 @@ def _assert_same(ref: list[PlanResult], new: list[PlanResult]) -> None:
                 assert torch.equal(x, y), name
             else:
                 torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4, msg=name)
-        torch.testing.assert_close(b.memory.gmm.means, a.memory.gmm.means, rtol=1e-4, atol=1e-5)
+        # the means refit from the elites carry the traces' float32 rounding (on the cpu preset at
+        # d_H 0.23: traces up to 2.5e-5 apart, means up to 1.7e-5): the traces' tolerance
+        torch.testing.assert_close(b.memory.gmm.means, a.memory.gmm.means, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("termination_cost", [0.0, 5.0])

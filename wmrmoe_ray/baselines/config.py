@@ -34,9 +34,11 @@ RLLIB_BASELINES = ("sac", "sac-lag", "cvpo", "dreamerv3")  # RLlib's algorithms,
 # an episode's start: the memory expert with one component) and, at SafeDreamer's planner default
 # mixture_coef 0.05, from the Lagrangian actor (the RL expert), with the same feasible-elite
 # selection and lowest-cost fallback; no router, no rule expert, and a uniform-random prefill
-# (SafeDreamer has no rule policy to start from)
+# (SafeDreamer has no rule policy to start from); its budget d_H stays at 1.5, the one its seeds
+# were trained with before the method's moved to 0.23 (decision 0003; docs/BASELINES.md)
 SAFEDREAMER_OVERLAY: dict[str, dict[str, Any]] = {
     "planner": {
+        "cost_budget": 1.5,
         "plain_cem": True,
         "use_memory_expert": True,
         "use_rule_expert": False,

@@ -109,7 +109,8 @@ class PlannerConfig:
     action_dim: int = ACTION_DIM  # A
     gamma: float = 0.99  # reward discount
     gamma_c: float = 1.0  # gamma_c of the feasibility check (paper: in (0, 1])
-    cost_budget: float = 1.5  # d_H: budget of the discounted H-step cost [cost units]; a collision costs 5
+    # d_H: budget of the discounted H-step cost [cost units]; a collision costs 5 (0.23: decision 0003)
+    cost_budget: float = 0.23
     init_std: float = 0.5  # prior std of the memory expert; also the cap of every GMM std
     min_std: float = 0.05  # floor of every GMM std (the variance floor of EM)
     memory_perturb_std: float = 0.1  # memory expert: std added in quadrature to the shifted GMM
