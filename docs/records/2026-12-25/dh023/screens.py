@@ -12,19 +12,14 @@ planner.memory_perturb_std=0.03 --policy-option planner.min_std=0.02`; `screen-t
 
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
+from table import paired  # the paired difference (SE) of table.py beside this file
 
 HERE = Path(__file__).parent
 SCREENS = {
     "spread": "sampling spread 0.03 / 0.02 (memory_perturb_std / min_std, from 0.1 / 0.05)",
     "topcomp": "executing the heaviest component's mean (execute = top_component)",
 }
-
-
-def paired(a: pd.Series, b: pd.Series) -> str:
-    d = b.astype(float).to_numpy() - a.astype(float).to_numpy()
-    return f"{d.mean():+.1f} ± {d.std(ddof=1) / np.sqrt(len(d)):.1f}"
 
 
 def main() -> None:
@@ -42,8 +37,8 @@ def main() -> None:
             assert list(s["seed"]) == list(b["seed"]), "the screens ran the same episodes"
             rows.append((label, s, b))
         for label, d, ref in rows:
-            sr_d = "" if ref is None else paired(100 * ref["success"], 100 * d["success"])
-            aer_d = "" if ref is None else paired(ref["return"], d["return"])
+            sr_d = "" if ref is None else paired(d, ref, "success")
+            aer_d = "" if ref is None else paired(d, ref, "return")
             print(
                 f"| {level} | {label} | {100 * d['success'].mean():.1f} | {d['return'].mean():.1f} | "
                 f"{d['cost'].mean():.1f} | {(d['return_comf'] / d['steps']).mean():.3f} | "
